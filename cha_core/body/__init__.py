@@ -1,0 +1,1 @@
+"""Body model, SMPL-X parameter layout, kinematics and motion."""

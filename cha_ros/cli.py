@@ -1,0 +1,27 @@
+"""The `cha` command: one entry point for running, recording, training and benchmarks.
+
+Each sub-command lives in its own module and exposes main(argv) -> int.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "launch": ("cha_ros.launcher", "start a node graph from a graph YAML (own launcher)"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        print("usage: cha <command> [options]\n\ncommands:")
+        for name, (_, help_text) in COMMANDS.items():
+            print(f"  {name:<12} {help_text}")
+        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    module_name, _ = COMMANDS[argv[0]]
+    return int(importlib.import_module(module_name).main(argv[1:]) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

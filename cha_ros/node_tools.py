@@ -1,0 +1,122 @@
+"""Shared pieces of every CHA-ROS node: QoS profiles, parameter declaration,
+/diagnostics reporting, dropping bad messages, and main()."""
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from typing import Callable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+NEWEST_ONLY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+"""Per-frame streams: keep only the newest frame (no queue growth)."""
+
+SENSOR_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                           reliability=ReliabilityPolicy.BEST_EFFORT,
+                           durability=DurabilityPolicy.VOLATILE)
+"""Live camera input from drivers that publish best effort."""
+
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+"""Models and keyframe sets: late or restarted nodes still get the last one."""
+
+RELIABLE_QUEUE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.VOLATILE)
+"""Recording and replay of every message (nothing dropped while matching)."""
+
+
+def declare(node: Node, name: str, default, description: str):
+    """Declare a parameter with a description and return its value."""
+    return node.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+
+class Diagnostics:
+    """Publishes a node's status on /diagnostics: at 1 Hz and at once on an error.
+
+    `drop(reason)` logs why a message was dropped, counts it and reports ERROR;
+    `ok(**values)` records the latest healthy state.
+    """
+
+    def __init__(self, node: Node, period_s: float = 1.0, keep_reasons: int = 5):
+        self._node = node
+        self._publisher = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._level = DiagnosticStatus.OK
+        self._message = "starting"
+        self._values: dict[str, str] = {}
+        self._dropped = 0
+        self._recent_reasons: deque[str] = deque(maxlen=keep_reasons)
+        self._last_error_time = 0.0
+        node.create_timer(period_s, self.publish)
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def ok(self, message: str = "running", **values) -> None:
+        if time.monotonic() - self._last_error_time > 5.0:
+            self._level, self._message = DiagnosticStatus.OK, message
+        self._values.update({key: str(value) for key, value in values.items()})
+
+    def warn(self, message: str) -> None:
+        self._node.get_logger().warning(message)
+        self._level, self._message = DiagnosticStatus.WARN, message
+        self.publish()
+
+    def drop(self, what: str, reason: str) -> None:
+        self._dropped += 1
+        self._recent_reasons.append(f"{what}: {reason}")
+        self._last_error_time = time.monotonic()
+        self._level, self._message = DiagnosticStatus.ERROR, f"dropped {what}: {reason}"
+        self._node.get_logger().error(f"dropped {what}: {reason}")
+        self.publish()
+
+    def publish(self) -> None:
+        values = dict(self._values, dropped=str(self._dropped))
+        for index, reason in enumerate(self._recent_reasons):
+            values[f"recent_drop_{index}"] = reason
+        status = DiagnosticStatus(level=self._level, name=self._node.get_fully_qualified_name(),
+                                  message=self._message, hardware_id="cha_ros",
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self._node.get_clock().now().to_msg()
+        self._publisher.publish(array)
+
+
+def guarded(diagnostics: Diagnostics, what: str, callback: Callable) -> Callable:
+    """Wrap a subscription callback: a ValueError drops the message with its reason."""
+
+    def wrapper(msg):
+        try:
+            return callback(msg)
+        except ValueError as error:
+            diagnostics.drop(what, str(error))
+        return None
+
+    return wrapper
+
+
+def run_node(node_class: type[Node], argv: list[str] | None = None) -> int:
+    """Standard main(): init, spin until Ctrl-C/SIGTERM or shutdown, clean up."""
+    argv = sys.argv if argv is None else argv
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = node_class()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
