@@ -78,9 +78,9 @@ class Skeleton:
             raise ValueError(f"rotations must be (N, {count}, 3, 3), got {tuple(rotations.shape)}")
         batch = rotations.shape[0]
         dtype, device = rotations.dtype, rotations.device
-        local = torch.as_tensor(self.parent_relative_rest(), dtype=dtype, device=device)
-        local = local.expand(batch, count, 4, 4).clone()
-        local[..., :3, :3] = local[..., :3, :3] @ rotations
+        rest = torch.as_tensor(self.parent_relative_rest(), dtype=dtype, device=device).expand(batch, count, 4, 4)
+        local = rest.clone()
+        local[..., :3, :3] = rest[..., :3, :3] @ rotations
         if translation is not None:
             roots = torch.as_tensor(np.flatnonzero(self.parents < 0), device=device)
             local[:, roots, :3, 3] = local[:, roots, :3, 3] + translation[:, None, :].to(dtype)

@@ -1,0 +1,169 @@
+"""Node `frame_selector`: picks the N camera frames that best cover the body's yaw and
+publishes them as a latched cha_msgs/KeyframeSet.
+
+Images and body parameters are paired by stamp in small bounded buffers; every paired
+frame is offered to cha_core.selection.KeyframeSelector, and only the frames that are
+still candidates keep their image, camera info and parameters.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from collections import OrderedDict
+
+import numpy as np
+from cha_msgs.msg import BodyParams, KeyframeSet
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image
+
+from cha_core.selection import FRAME_CONVENTIONS, KeyframeSelector, SelectorConfig, yaw_from_global_orient
+from cha_ros.conversions import body_params_from_msg, image_to_array, ns_to_stamp, stamp_to_ns
+from cha_ros.hps_node import camera_qos
+from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, guarded, run_node
+
+
+class StampBuffer:
+    """The newest `capacity` messages keyed by stamp (ns)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.items: OrderedDict[int, object] = OrderedDict()
+
+    def put(self, stamp_ns: int, item) -> None:
+        self.items[stamp_ns] = item
+        self.items.move_to_end(stamp_ns)
+        while len(self.items) > self.capacity:
+            self.items.popitem(last=False)
+
+    def take(self, stamp_ns: int, tolerance_ns: int):
+        """Remove and return the item nearest to stamp_ns within tolerance, else None."""
+        best = min(self.items, key=lambda key: abs(key - stamp_ns), default=None)
+        if best is None or abs(best - stamp_ns) > tolerance_ns:
+            return None
+        return self.items.pop(best)
+
+
+def validate_camera_info(msg: CameraInfo) -> None:
+    if msg.width == 0 or msg.height == 0:
+        raise ValueError(f"camera info has zero size {msg.width}x{msg.height}")
+    if not np.all(np.isfinite(np.asarray(msg.k, dtype=np.float64))):
+        raise ValueError("camera info K contains NaN or inf")
+
+
+class FrameSelectorNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("frame_selector", **node_options)
+        self.selector = KeyframeSelector(SelectorConfig(
+            num_keyframes=declare(self, "num_keyframes", 5, "frames to select (N)"),
+            min_confidence=declare(self, "min_confidence", 0.5, "frames below this confidence are ignored"),
+            dedupe_tolerance_deg=declare(self, "dedupe_tolerance_deg", 4.0,
+                                         "frames closer in yaw than this keep only the best one, deg"),
+            coverage_tolerance_deg=declare(self, "coverage_tolerance_deg", 10.0,
+                                           "ready when the largest yaw gap <= 360/N + this, deg"),
+            max_frames=declare(self, "max_frames", 900, "ready after this many paired frames anyway"),
+        ))
+        self.yaw_frame = declare(self, "yaw_frame", "camera",
+                                 "frame of global_orient: camera (optical, y down) or world (y up)")
+        if self.yaw_frame not in FRAME_CONVENTIONS:
+            raise ValueError(f"yaw_frame must be one of {FRAME_CONVENTIONS}, got {self.yaw_frame!r}")
+        self.republish = declare(self, "republish_on_improvement", True,
+                                 "after the first set, publish again when the largest gap shrinks")
+        self.improvement = math.radians(declare(self, "improvement_deg", 2.0,
+                                                "gap reduction that counts as an improvement, deg"))
+        self.tolerance_ns = int(1e6 * declare(self, "stamp_tolerance_ms", 1.0,
+                                              "largest stamp difference that pairs image and params, ms"))
+        pair_buffer = declare(self, "pair_buffer", 10, "unpaired images / params kept while waiting")
+        image_qos = camera_qos(declare(self, "camera_qos", "reliable",
+                                       "QoS of camera topics: reliable (newest only) or best_effort"))
+        self.images = StampBuffer(pair_buffer)
+        self.params = StampBuffer(pair_buffer)
+        self.camera_infos = StampBuffer(pair_buffer)
+        self.latest_camera_info: CameraInfo | None = None
+        self.frames: dict[int, tuple[Image, BodyParams, CameraInfo]] = {}
+        self.next_index = 0
+        self.published_gap: float | None = None
+        self.diagnostics = Diagnostics(self)
+        self.publisher = self.create_publisher(KeyframeSet, "keyframes", LATCHED)
+        self.create_subscription(Image, "camera/image_raw",
+                                 guarded(self.diagnostics, "image", self.on_image), image_qos)
+        self.create_subscription(CameraInfo, "camera/camera_info",
+                                 guarded(self.diagnostics, "camera_info", self.on_camera_info), image_qos)
+        self.create_subscription(BodyParams, "body_params",
+                                 guarded(self.diagnostics, "body_params", self.on_params), NEWEST_ONLY)
+
+    @property
+    def finished(self) -> bool:
+        return self.published_gap is not None and not self.republish
+
+    def on_camera_info(self, msg: CameraInfo) -> None:
+        validate_camera_info(msg)
+        self.camera_infos.put(stamp_to_ns(msg.header.stamp), msg)
+        self.latest_camera_info = msg
+
+    def on_image(self, msg: Image) -> None:
+        if self.finished:
+            return
+        image_to_array(msg)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        params = self.params.take(stamp_ns, self.tolerance_ns)
+        if params is None:
+            self.images.put(stamp_ns, msg)
+        else:
+            self.add_frame(msg, *params)
+
+    def on_params(self, msg: BodyParams) -> None:
+        if self.finished:
+            return
+        params = body_params_from_msg(msg)
+        if not 0.0 <= params.confidence <= 1.0:
+            raise ValueError(f"confidence {params.confidence} is outside [0, 1]")
+        yaw = yaw_from_global_orient(params.global_orient, self.yaw_frame)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        image = self.images.take(stamp_ns, self.tolerance_ns)
+        if image is None:
+            self.params.put(stamp_ns, (msg, yaw, params.confidence))
+        else:
+            self.add_frame(image, msg, yaw, params.confidence)
+
+    def add_frame(self, image: Image, params: BodyParams, yaw: float, confidence: float) -> None:
+        index = self.next_index
+        self.next_index += 1
+        stamp_ns = stamp_to_ns(image.header.stamp)
+        if self.selector.add(index, stamp_ns, yaw, confidence):
+            info = self.camera_infos.take(stamp_ns, self.tolerance_ns) or self.latest_camera_info or CameraInfo()
+            self.frames[index] = (image, params, info)
+            kept = set(self.selector.candidate_indices)
+            self.frames = {key: value for key, value in self.frames.items() if key in kept}
+        self.diagnostics.ok(frames=self.selector.frames_seen, candidates=len(self.frames))
+        if not self.selector.ready():
+            return
+        selection = self.selector.select()
+        if self.published_gap is None or selection.max_gap < self.published_gap - self.improvement:
+            self.publish_selection(selection)
+
+    def publish_selection(self, selection) -> None:
+        msg = KeyframeSet()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        for index, stamp_ns, yaw, reason in zip(selection.indices, selection.stamps_ns, selection.yaws,
+                                                selection.reasons):
+            image, params, info = self.frames[index]
+            msg.images.append(image)
+            msg.body_params.append(params)
+            msg.camera_infos.append(info)
+            msg.source_stamps.append(ns_to_stamp(stamp_ns))
+            msg.source_indices.append(index)
+            msg.yaw.append(float(yaw))
+            msg.reasons.append(reason)
+        msg.max_gap = float(selection.max_gap)
+        self.publisher.publish(msg)
+        self.published_gap = selection.max_gap
+        self.get_logger().info(f"published {len(selection.indices)} keyframes, largest yaw gap "
+                               f"{math.degrees(selection.max_gap):.0f}°: " + " | ".join(selection.reasons))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(FrameSelectorNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

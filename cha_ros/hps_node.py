@@ -1,0 +1,125 @@
+"""Node `hps`: body parameters (cha_msgs/BodyParams) for every valid camera image.
+
+Backend 'replay' (the only one so far) publishes recorded parameters
+(`recorded/body_params`) re-stamped with the image they belong to; an image whose
+recorded parameters have not arrived yet waits briefly in a small pending buffer.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+
+import numpy as np
+from cha_msgs.msg import BodyParams
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+
+from cha_core.hps import BodyEstimate, ReplayStore
+from cha_ros.conversions import body_params_from_msg, body_params_to_msg, image_to_array, stamp_to_ns
+from cha_ros.node_tools import (NEWEST_ONLY, RELIABLE_QUEUE, SENSOR_STREAM, Diagnostics, declare, guarded,
+                                run_node)
+
+BACKENDS = ("replay",)
+CAMERA_QOS = {"reliable": NEWEST_ONLY, "best_effort": SENSOR_STREAM}
+
+
+def camera_qos(name: str):
+    if name not in CAMERA_QOS:
+        raise ValueError(f"camera_qos must be one of {', '.join(CAMERA_QOS)}, got {name!r}")
+    return CAMERA_QOS[name]
+
+
+def estimate_from_msg(msg: BodyParams) -> BodyEstimate:
+    """BodyEstimate (parameters + camera) from cha_msgs/BodyParams; raises ValueError."""
+    weak = np.asarray(msg.weak_perspective, dtype=np.float32)
+    intrinsics = np.asarray(msg.intrinsics, dtype=np.float64)
+    if weak.size not in (0, 3):
+        raise ValueError(f"weak_perspective has {weak.size} values, expected 3 or none")
+    if intrinsics.size not in (0, 9):
+        raise ValueError(f"intrinsics has {intrinsics.size} values, expected 9 or none")
+    estimate = BodyEstimate(params=body_params_from_msg(msg), camera_model=int(msg.camera_model),
+                            weak_perspective=weak if weak.size else None,
+                            intrinsics=intrinsics.reshape(3, 3) if intrinsics.size else None,
+                            frame_id=msg.header.frame_id)
+    estimate.validate()
+    return estimate
+
+
+def estimate_to_msg(estimate: BodyEstimate, stamp) -> BodyParams:
+    return body_params_to_msg(estimate.params, stamp, estimate.frame_id, estimate.camera_model,
+                              estimate.weak_perspective, estimate.intrinsics)
+
+
+class HpsNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("hps", **node_options)
+        backend = declare(self, "backend", "replay", f"body estimator: {', '.join(BACKENDS)}")
+        if backend not in BACKENDS:
+            self.get_logger().fatal(f"unknown hps backend {backend!r}")
+            raise ValueError(f"unknown hps backend {backend!r} (available: {', '.join(BACKENDS)})")
+        image_qos = camera_qos(declare(self, "camera_qos", "reliable",
+                                       "QoS of camera/image_raw: reliable (newest only) or best_effort"))
+        self.tolerance_ns = int(1e6 * declare(self, "stamp_tolerance_ms", 1.0,
+                                              "largest |image stamp - recorded stamp| that matches, ms"))
+        self.wait_s = declare(self, "pending_wait_s", 0.5,
+                              "how long an image waits for its recorded parameters, s")
+        self.store = ReplayStore(declare(self, "replay_capacity", 600,
+                                         "recorded parameter sets kept (oldest evicted)"))
+        pending_images = declare(self, "pending_images", 4, "images waiting for parameters (oldest dropped)")
+        if pending_images < 1:
+            raise ValueError(f"pending_images must be >= 1, got {pending_images}")
+        self.pending: deque[tuple[int, object, float]] = deque(maxlen=pending_images)
+        self.diagnostics = Diagnostics(self)
+        self.published = 0
+        self.publisher = self.create_publisher(BodyParams, "body_params", NEWEST_ONLY)
+        self.create_subscription(Image, "camera/image_raw",
+                                 guarded(self.diagnostics, "image", self.on_image), image_qos)
+        self.create_subscription(BodyParams, "recorded/body_params",
+                                 guarded(self.diagnostics, "recorded body_params", self.on_recorded),
+                                 RELIABLE_QUEUE)
+        self.create_timer(0.05, self.expire_pending)
+
+    def on_recorded(self, msg: BodyParams) -> None:
+        self.store.add(stamp_to_ns(msg.header.stamp), estimate_from_msg(msg))
+        waiting = list(self.pending)
+        self.pending.clear()
+        for stamp_ns, stamp, deadline in waiting:
+            if not self.publish_for(stamp_ns, stamp):
+                self.pending.append((stamp_ns, stamp, deadline))
+
+    def on_image(self, msg: Image) -> None:
+        image_to_array(msg)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        if self.publish_for(stamp_ns, msg.header.stamp):
+            return
+        if len(self.pending) == self.pending.maxlen:
+            oldest = self.pending.popleft()
+            self.diagnostics.drop("image", f"pending buffer full; no recorded body parameters for stamp "
+                                           f"{oldest[0]} ns")
+        self.pending.append((stamp_ns, msg.header.stamp, time.monotonic() + self.wait_s))
+
+    def publish_for(self, stamp_ns: int, stamp) -> bool:
+        estimate = self.store.lookup(stamp_ns, self.tolerance_ns)
+        if estimate is None:
+            return False
+        self.publisher.publish(estimate_to_msg(estimate, stamp))
+        self.published += 1
+        self.diagnostics.ok(published=self.published, recorded=len(self.store), pending=len(self.pending))
+        return True
+
+    def expire_pending(self) -> None:
+        now = time.monotonic()
+        while self.pending and self.pending[0][2] <= now:
+            stamp_ns, _, _ = self.pending.popleft()
+            self.diagnostics.drop("image", f"no recorded body parameters within "
+                                           f"{self.tolerance_ns / 1e6:g} ms of stamp {stamp_ns} ns "
+                                           f"after {self.wait_s:g} s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(HpsNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

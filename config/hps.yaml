@@ -1,0 +1,17 @@
+# Node `hps`: body parameters (cha_msgs/BodyParams on body_params) for every camera image.
+/**:
+  ros__parameters:
+    # Body estimator. 'replay' republishes recorded parameters (recorded/body_params)
+    # re-stamped with the matching camera image; it is the only backend so far.
+    backend: replay
+    # QoS of camera/image_raw: 'reliable' (keep newest, as the project's own nodes and bag
+    # replay publish) or 'best_effort' (camera drivers' sensor-data QoS).
+    camera_qos: reliable
+    # An image matches recorded parameters whose stamp is within this many ms.
+    stamp_tolerance_ms: 1.0
+    # How long an image waits for its recorded parameters before it is dropped (s), and
+    # how many images may wait at once (the oldest is dropped when full).
+    pending_wait_s: 0.5
+    pending_images: 4
+    # Recorded parameter sets kept for lookup (oldest stamps evicted): 20 s at 30 fps.
+    replay_capacity: 600
