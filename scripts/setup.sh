@@ -66,7 +66,7 @@ if ! stamp_ok msgs "$MSG_HASH"; then
 fi
 
 # 4. Body model cache (anny builds its compact model data once, about 2 minutes).
-if false && ! stamp_ok anny "$(ls "$ANNY_CACHE_DIR" 2>/dev/null | grep -c compact)"; then
+if ! stamp_ok anny "$(ls "$ANNY_CACHE_DIR" 2>/dev/null | grep -c compact)"; then
   step "building the anny body-model cache in .cache/anny (one time, about 2 minutes)"
   "$VENV/bin/python" -m cha_core.body.anny_backend --build-cache
   stamp_set anny "$(ls "$ANNY_CACHE_DIR" | grep -c compact)"

@@ -1,0 +1,141 @@
+"""The motion library: real clips retargeted to SMPL-X, and the `cha motion` command.
+
+Clips: the CMU BVH files in ../shared/data/cmu_mocap (names cmu_<subject>_<trial>) and
+the DeepMimic humanoid3d clips in the pybullet wheel (names deepmimic_<motion>).
+
+    cha motion list      duration, frames at 30 fps and peak joint speed of every clip,
+                         slowest first
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cha_core.body.motion.bvh import CMU_JOINT_MAP, load_bvh
+from cha_core.body.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic
+from cha_core.body.motion.retarget import OUTPUT_FPS, JointMap, MotionClip, SourceMotion, retarget
+
+SHARED_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
+CMU_DIRECTORY = SHARED_DATA / "cmu_mocap"
+
+
+def deepmimic_directory() -> Path:
+    """pybullet_data/data/motions (where the humanoid3d_*.txt clips ship)."""
+    import pybullet_data
+
+    return Path(pybullet_data.getDataPath()) / "data" / "motions"
+
+
+@dataclass(frozen=True)
+class ClipSource:
+    """A clip file and the loader / joint map that read it."""
+
+    name: str
+    path: Path
+    kind: str
+
+    def load(self) -> tuple[SourceMotion, JointMap]:
+        if self.kind == "cmu":
+            return load_bvh(self.path, name=self.name), CMU_JOINT_MAP
+        return load_deepmimic(self.path, name=self.name), DEEPMIMIC_JOINT_MAP
+
+
+def clip_sources() -> dict[str, ClipSource]:
+    """Every clip found on disk by name (CMU clips only where ../shared/data is present)."""
+    sources: dict[str, ClipSource] = {}
+    for path in sorted(CMU_DIRECTORY.glob("*.bvh")):
+        name = "cmu_" + path.stem.removeprefix("scaled_")
+        sources[name] = ClipSource(name, path, "cmu")
+    for path in sorted(deepmimic_directory().glob("humanoid3d_*.txt")):
+        name = "deepmimic_" + path.stem.removeprefix("humanoid3d_")
+        sources[name] = ClipSource(name, path, "deepmimic")
+    return sources
+
+
+def list_clips() -> list[str]:
+    """Names of all clips, sorted."""
+    return sorted(clip_sources())
+
+
+@functools.lru_cache(maxsize=1)
+def anny_tpose_joints() -> np.ndarray:
+    """(22, 3) SMPL-X joint positions of the default anny body at the zero SMPL-X pose (its T-pose)."""
+    import torch
+
+    from cha_core.body.anny_backend import AnnyBody
+    from cha_core.body.smplx_adapter import smplx_joint_positions
+
+    skeleton = AnnyBody().skeleton()
+    zeros = torch.zeros(1, 22, 3, dtype=torch.float64)
+    joints = smplx_joint_positions(skeleton, zeros[:, 0], zeros[:, 1:])
+    return joints[0].numpy().copy()
+
+
+def load_clip(name: str, fps: float = OUTPUT_FPS, target_rest_joints: np.ndarray | None = None) -> MotionClip:
+    """Load and retarget one clip.
+
+    Args:
+        name: a name from list_clips().
+        fps: output rate.
+        target_rest_joints: (22, 3) T-pose joints of the body that plays the clip; None
+            uses the default anny body's (anny_tpose_joints()).
+    """
+    sources = clip_sources()
+    if name not in sources:
+        raise KeyError(f"unknown clip {name!r}; known: {', '.join(sorted(sources))}")
+    source, joint_map = sources[name].load()
+    rest = anny_tpose_joints() if target_rest_joints is None else target_rest_joints
+    return retarget(source, joint_map, fps=fps, target_rest_joints=rest)
+
+
+@dataclass(frozen=True)
+class ClipSummary:
+    name: str
+    duration_s: float
+    frames: int
+    peak_speed_m_s: float
+    load_ms: float
+
+
+def summarize_clips(fps: float = OUTPUT_FPS) -> list[ClipSummary]:
+    """Summaries of all clips, slowest peak joint speed first (rest joints do not change speeds,
+    so the canonical T-pose is used and anny is not loaded)."""
+    from tqdm import tqdm
+
+    summaries = []
+    for name, clip_source in tqdm(sorted(clip_sources().items()), desc="clips", file=sys.stderr, leave=False):
+        start = time.perf_counter()
+        clip = retarget(*clip_source.load(), fps=fps)
+        elapsed = (time.perf_counter() - start) * 1000.0
+        summaries.append(ClipSummary(name, clip.duration, clip.frame_count, clip.peak_joint_speed(), elapsed))
+    return sorted(summaries, key=lambda summary: summary.peak_speed_m_s)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cha motion", description="real motion clips retargeted to SMPL-X")
+    commands = parser.add_subparsers(dest="command", required=True)
+    listing = commands.add_parser("list", help="list clips with duration, frames and peak joint speed")
+    listing.add_argument("--fps", type=float, default=OUTPUT_FPS, help="output frame rate (Hz)")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.command == "list":
+        summaries = summarize_clips(args.fps)
+        if not summaries:
+            print("no clips found", file=sys.stderr)
+            return 1
+        print(f"{'clip':<26} {'duration s':>10} {'frames':>7} {'peak m/s':>9} {'load ms':>8}")
+        for summary in summaries:
+            print(f"{summary.name:<26} {summary.duration_s:>10.2f} {summary.frames:>7d} "
+                  f"{summary.peak_speed_m_s:>9.2f} {summary.load_ms:>8.1f}")
+        if not CMU_DIRECTORY.is_dir():
+            print(f"(CMU clips skipped: {CMU_DIRECTORY} is absent)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""Node `bag_player`: replays a bag (cha_ros.bag format) at its recorded timing.
+
+Messages are published as the recorded CDR bytes (nothing is deserialized). Topics recorded
+as latched are published reliable + transient_local, the others reliable with a queue of 100.
+With publish_clock the bag time goes out on /clock, so nodes with use_sim_time follow the bag.
+
+    python -m cha_ros.bag_player --ros-args -p bag:=bags/run1 -p rate:=2.0
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+from rosgraph_msgs.msg import Clock
+
+from cha_ros.bag import BagReader
+from cha_ros.conversions import get_message, ns_to_stamp
+from cha_ros.node_tools import LATCHED, RELIABLE_QUEUE, declare
+
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+CLOCK_PERIOD_S = 0.05
+
+
+def declare_string_list(node: Node, name: str, description: str) -> list[str]:
+    """A string-list parameter whose default is empty (rclpy cannot infer a type from [])."""
+    value = node.declare_parameter(name, Parameter.Type.STRING_ARRAY,
+                                   ParameterDescriptor(description=description)).value
+    return [item for item in (value or []) if item]
+
+
+@dataclass
+class PlaybackSchedule:
+    """Maps bag log times to monotonic wall times for a playback rate (> 0)."""
+
+    rate: float
+    first_log_time_ns: int
+    wall_start_s: float
+
+    def __post_init__(self):
+        if not self.rate > 0.0:
+            raise ValueError(f"rate must be > 0, got {self.rate}")
+
+    def due_s(self, log_time_ns: int) -> float:
+        return self.wall_start_s + (log_time_ns - self.first_log_time_ns) * 1e-9 / self.rate
+
+    def bag_time_ns(self, wall_s: float) -> int:
+        return self.first_log_time_ns + int((wall_s - self.wall_start_s) * self.rate * 1e9)
+
+
+class BagPlayer(Node):
+    def __init__(self):
+        super().__init__("bag_player")
+        self.bag_path = declare(self, "bag", "", "bag directory or .mcap file to replay")
+        self.rate = float(declare(self, "rate", 1.0, "playback speed factor (2.0 = twice as fast)"))
+        self.loop = declare(self, "loop", False, "restart at the end of the bag")
+        self.start_delay_s = float(declare(self, "start_delay_s", 1.0,
+                                           "seconds to wait after creating publishers (matching)"))
+        self.publish_clock = declare(self, "publish_clock", True, "publish the bag time on /clock")
+        self.exit_on_end = declare(self, "exit_on_end", True, "exit with code 0 at the end of the bag")
+        self.wait_timeout_s = float(declare(self, "wait_timeout_s", 10.0,
+                                            "longest wait for the wait_for_subscribers topics, s"))
+        selected = declare_string_list(self, "topics", "topics to replay (empty = all)")
+        self.wait_for = declare_string_list(self, "wait_for_subscribers",
+                                            "topics that need a subscriber before playback starts")
+        if not self.bag_path:
+            raise ValueError("parameter 'bag' is required")
+        if not self.rate > 0.0:
+            raise ValueError(f"rate must be > 0, got {self.rate}")
+        self.reader = BagReader(self.bag_path)
+        bag_topics = self.reader.topics()
+        missing = [topic for topic in selected if topic not in bag_topics]
+        if missing:
+            self.get_logger().warning(f"topics not in the bag: {missing}")
+        self.topics = {t: v for t, v in bag_topics.items() if not selected or t in selected}
+        if self.publish_clock:
+            self.topics.pop("/clock", None)  # the player's own /clock replaces a recorded one
+        self.publishers_by_topic = {
+            topic: self.create_publisher(get_message(type_name), topic,
+                                         LATCHED if qos == "latched" else RELIABLE_QUEUE)
+            for topic, (type_name, qos) in self.topics.items()}
+        self.clock_publisher = self.create_publisher(Clock, "/clock", CLOCK_QOS) if self.publish_clock else None
+        self.total = self._message_total()
+        self.get_logger().info(f"bag {self.bag_path}: {len(self.topics)} topics, "
+                               f"{self.total if self.total is not None else '?'} messages, rate {self.rate}")
+
+    def _message_total(self) -> int | None:
+        counts = self.reader.message_counts()
+        if counts is None:
+            return None
+        return sum(count for topic, count in counts.items() if topic in self.topics)
+
+    def _wait(self, until_s: float, schedule: PlaybackSchedule | None = None) -> None:
+        """Spin (services, clock) until the monotonic time `until_s`."""
+        while True:
+            remaining = until_s - time.monotonic()
+            if remaining <= 0.0:
+                return
+            rclpy.spin_once(self, timeout_sec=min(remaining, CLOCK_PERIOD_S))
+            if schedule is not None and self.clock_publisher is not None:
+                self._publish_clock(schedule.bag_time_ns(min(time.monotonic(), until_s)))
+
+    def _publish_clock(self, bag_time_ns: int) -> None:
+        self.clock_publisher.publish(Clock(clock=ns_to_stamp(bag_time_ns)))
+
+    def wait_for_subscribers(self) -> None:
+        deadline = time.monotonic() + self.wait_timeout_s
+        for topic in self.wait_for:
+            publisher = self.publishers_by_topic.get(topic)
+            if publisher is None:
+                self.get_logger().warning(f"wait_for_subscribers: {topic} is not played")
+                continue
+            while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+                rclpy.spin_once(self, timeout_sec=0.05)
+            if publisher.get_subscription_count() == 0:
+                self.get_logger().warning(f"no subscriber on {topic} after {self.wait_timeout_s:.0f} s")
+
+    def play_once(self) -> int:
+        """Publish the whole bag once; returns the number of messages published."""
+        schedule = None
+        published = 0
+        last_report = time.monotonic()
+        for topic, _, log_time_ns, data in self.reader.messages(list(self.topics)):
+            if schedule is None:
+                schedule = PlaybackSchedule(self.rate, log_time_ns, time.monotonic())
+            self._wait(schedule.due_s(log_time_ns), schedule)
+            if self.clock_publisher is not None:
+                self._publish_clock(log_time_ns)
+            self.publishers_by_topic[topic].publish(bytes(data))
+            published += 1
+            if time.monotonic() - last_report >= 2.0:
+                last_report = time.monotonic()
+                share = f" ({100.0 * published / self.total:.0f}%)" if self.total else ""
+                self.get_logger().info(f"played {published} messages{share}, "
+                                       f"bag time {(log_time_ns - schedule.first_log_time_ns) * 1e-9:.1f} s")
+        return published
+
+    def run(self) -> int:
+        self.wait_for_subscribers()
+        self._wait(time.monotonic() + self.start_delay_s)
+        while True:
+            published = self.play_once()
+            self.get_logger().info(f"end of bag: {published} messages published")
+            if not self.loop:
+                break
+        # Reliable messages still in flight when the process exits are lost: let them go out.
+        self._wait(time.monotonic() + 0.5)
+        if not self.exit_on_end:
+            rclpy.spin(self)
+        return 0
+
+
+def cli_arguments(argv: list[str]) -> list[str]:
+    """`cha play BAG [--rate R] [--loop] [--topics T ...] [--no-clock]` -> ROS arguments."""
+    parser = argparse.ArgumentParser(prog="cha play", description="replay a bag")
+    parser.add_argument("bag", nargs="?", help="bag directory or .mcap file")
+    parser.add_argument("--rate", type=float, help="playback speed factor")
+    parser.add_argument("--loop", action="store_true", help="restart at the end")
+    parser.add_argument("--topics", nargs="+", help="topics to replay (default all)")
+    parser.add_argument("--no-clock", action="store_true", help="do not publish /clock")
+    options = parser.parse_args(remove_ros_args(["cha play", *argv])[1:])
+    overrides = []
+    if options.bag:
+        overrides += ["-p", f"bag:={options.bag}"]
+    if options.rate is not None:
+        overrides += ["-p", f"rate:={options.rate}"]
+    if options.loop:
+        overrides += ["-p", "loop:=true"]
+    if options.topics:
+        overrides += ["-p", f"topics:=[{','.join(options.topics)}]"]
+    if options.no_clock:
+        overrides += ["-p", "publish_clock:=false"]
+    return [*argv, "--ros-args", *overrides] if overrides else list(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `python -m cha_ros.bag_player` and `cha play` (argv without program name)."""
+    argv = sys.argv[1:] if argv is None else argv
+    rclpy.init(args=["bag_player", *cli_arguments(argv)])
+    node = None
+    try:
+        node = BagPlayer()
+        return node.run()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    except (ValueError, FileNotFoundError) as error:
+        print(f"bag_player: {error}", file=sys.stderr)
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

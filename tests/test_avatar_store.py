@@ -1,0 +1,112 @@
+"""avatar_store node in-process: load -> latched publish, save new versions, bad files."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from cha_core.avatar import load_avatar, save_avatar
+from cha_ros.avatar_store import AvatarStore, avatar_file_name
+from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message
+from cha_ros.node_tools import LATCHED
+from test_drive import make_arm_avatar
+
+AvatarModel = get_message("cha_msgs/AvatarModel")
+
+
+def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        executor.spin_once(timeout_sec=0.05)
+    return predicate()
+
+
+@pytest.fixture
+def executor(rclpy_context):
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    yield executor
+    for node in list(executor.get_nodes()):
+        executor.remove_node(node)
+        node.destroy_node()
+    executor.shutdown()
+
+
+def _store(rclpy_context, executor, **parameters):
+    node = AvatarStore(context=rclpy_context, parameter_overrides=[
+        Parameter(name, value=value) for name, value in parameters.items()])
+    executor.add_node(node)
+    return node
+
+
+def _probe(rclpy_context, executor):
+    node = Node("probe", context=rclpy_context)
+    executor.add_node(node)
+    return node
+
+
+def _diagnostic_errors(probe):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    errors = []
+    probe.create_subscription(DiagnosticArray, "/diagnostics", lambda msg: errors.extend(
+        s.message for s in msg.status if s.level == DiagnosticStatus.ERROR and "avatar_store" in s.name), 10)
+    return errors
+
+
+def test_loaded_avatar_is_latched_for_late_subscribers(rclpy_context, executor, tmp_path):
+    avatar = make_arm_avatar()
+    path = save_avatar(avatar, tmp_path / "arm.npz")
+    _store(rclpy_context, executor, load=str(path))
+    executor.spin_once(timeout_sec=0.2)
+    received = []
+    probe = _probe(rclpy_context, executor)
+    probe.create_subscription(AvatarModel, "avatar", received.append, LATCHED)
+    assert spin_until(executor, lambda: received), "late subscriber did not get the latched avatar"
+    got = avatar_from_msg(received[0])
+    assert got.avatar_id == "arm" and got.version == 1
+    np.testing.assert_allclose(got.body.vertices, avatar.body.vertices)
+    np.testing.assert_array_equal(got.body.faces, avatar.body.faces)
+    assert [g.name for g in got.garments] == ["sleeve"]
+
+
+def test_every_new_avatar_version_is_saved(rclpy_context, executor, tmp_path):
+    store = _store(rclpy_context, executor, save_dir=str(tmp_path / "saved"))
+    probe = _probe(rclpy_context, executor)
+    publisher = probe.create_publisher(AvatarModel, "avatar", LATCHED)
+    assert spin_until(executor, lambda: publisher.get_subscription_count() > 0)
+    avatar = make_arm_avatar()
+    avatar.avatar_id = "user/7"
+    for version in (1, 1, 2):
+        avatar.version = version
+        avatar.body.vertices = avatar.body.vertices * 1.01
+        publisher.publish(avatar_to_msg(avatar))
+        assert spin_until(executor, lambda: (avatar.avatar_id, version) in store.saved)
+    files = sorted(p.name for p in (tmp_path / "saved").iterdir())
+    assert files == ["user_7_v1.npz", "user_7_v2.npz"]
+    saved = load_avatar(tmp_path / "saved" / "user_7_v2.npz")
+    assert saved.version == 2
+    np.testing.assert_allclose(saved.body.vertices, avatar.body.vertices, rtol=1e-6)
+    assert avatar_file_name("a b", 3) == "a_b_v3.npz"
+
+
+@pytest.mark.parametrize("content", [None, b"not a zip file", b"PK\x03\x04truncated"])
+def test_missing_or_corrupt_file_reports_an_error_and_keeps_running(rclpy_context, executor, tmp_path, content):
+    path = tmp_path / "avatar.npz"
+    if content is not None:
+        path.write_bytes(content)
+    store = _store(rclpy_context, executor, load=str(path), save_dir=str(tmp_path / "saved"))
+    probe = _probe(rclpy_context, executor)
+    errors = _diagnostic_errors(probe)
+    assert spin_until(executor, lambda: errors), "no ERROR diagnostic for a bad avatar file"
+    assert "cannot load" in errors[0] and str(path) in errors[0]
+    assert store.diagnostics.dropped == 1
+    # Still serving: a good avatar published by someone else is saved.
+    publisher = probe.create_publisher(AvatarModel, "avatar", LATCHED)
+    publisher.publish(avatar_to_msg(make_arm_avatar()))
+    assert spin_until(executor, lambda: ("arm", 1) in store.saved)

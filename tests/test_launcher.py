@@ -1,0 +1,181 @@
+"""cha_ros.launcher: graph files to command lines, and process supervision."""
+from __future__ import annotations
+
+import io
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from cha_ros.bag import BagReader, BagWriter
+from cha_ros.launcher import ProcessGraph, ProcessSpec, build_specs
+
+REPO = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+GRAPH = {
+    "camera_topic": "/camera/image",
+    "nodes": [
+        {"name": "player", "module": "cha_ros.bag_player", "when": "bag", "exit_ends_graph": True,
+         "params": {"bag": "${bag}", "topics": ["/camera/image"]}},
+        {"name": "estimator", "module": "cha_ros.some_node", "params": {"rate": 30.0, "flag": True},
+         "params_files": ["graph_test_echo.yaml"], "remaps": {"in": "${camera_topic}"}, "namespace": "body"},
+        {"name": "driver", "module": "cha_ros.camera", "when": "camera", "required": False},
+    ],
+}
+
+
+def test_bag_mode_selects_nodes_sets_sim_time_and_substitutes():
+    specs = build_specs(GRAPH, bag="bags/run1", namespace="/cha", overrides=["estimator.rate=10.0"])
+    assert [s.name for s in specs] == ["player", "estimator"]
+    player, estimator = specs
+    assert player.exit_ends_graph and player.argv[:4] == [sys.executable, "-m", "cha_ros.bag_player", "--ros-args"]
+    assert "bag:=bags/run1" in player.argv and "topics:=[/camera/image]" in player.argv
+    assert "use_sim_time:=true" in estimator.argv and "__ns:=/cha/body" in estimator.argv
+    assert "__node:=estimator" in estimator.argv and "flag:=true" in estimator.argv
+    assert estimator.argv.index("rate:=30.0") < estimator.argv.index("rate:=10.0")  # --set wins
+    assert "in:=/camera/image" in estimator.argv
+    assert estimator.argv[estimator.argv.index("--params-file") + 1] == str(REPO / "config" / "graph_test_echo.yaml")
+
+
+def test_camera_mode_remaps_camera_topic_and_skips_bag_nodes():
+    specs = build_specs(GRAPH, camera_topic="/usb_cam/image_raw")
+    assert [s.name for s in specs] == ["estimator", "driver"]
+    assert all("use_sim_time:=true" not in s.argv for s in specs)
+    assert "/camera/image:=/usb_cam/image_raw" in specs[0].argv and "in:=/usb_cam/image_raw" in specs[0].argv
+    assert specs[1].required is False
+
+
+def test_bag_player_is_added_when_graph_has_none():
+    graph = {"nodes": [GRAPH["nodes"][1]]}
+    specs = build_specs(graph, bag="b")
+    assert [s.name for s in specs] == ["estimator", "bag_player"] and specs[1].exit_ends_graph
+
+
+def test_invalid_graphs_are_rejected():
+    with pytest.raises(ValueError, match="node.param=value"):
+        build_specs(GRAPH, overrides=["rate=3"])
+    with pytest.raises(ValueError, match="not in the graph"):
+        build_specs(GRAPH, overrides=["nobody.rate=3"])
+    with pytest.raises(ValueError, match="when must be"):
+        build_specs({"nodes": [{"name": "a", "module": "m", "when": "sometimes"}]})
+    with pytest.raises(FileNotFoundError):
+        build_specs({"nodes": [{"name": "a", "module": "m", "params_files": ["missing.yaml"]}]})
+
+
+def python_process(name: str, code: str, **options) -> ProcessSpec:
+    return ProcessSpec(name, [PY, "-u", "-c", code], **options)
+
+
+SLEEPER = "import time; print('up', flush=True); time.sleep(60)"
+
+
+def test_required_failure_stops_the_graph_with_prefixed_logs():
+    output = io.StringIO()
+    graph = ProcessGraph([python_process("sleeper", SLEEPER),
+                          python_process("crasher", "import time, sys; time.sleep(0.5); print('bye'); sys.exit(3)")],
+                         output=output, colour=False)
+    start = time.monotonic()
+    result = graph.run(timeout_s=30)
+    assert result.exit_code == 1 and "crasher" in result.reason
+    assert result.returncodes["crasher"] == 3 and result.returncodes["sleeper"] != 0 and not result.killed
+    assert time.monotonic() - start < 10
+    lines = output.getvalue().splitlines()
+    assert "[sleeper] up" in lines and "[crasher] bye" in lines
+
+
+def test_optional_failure_is_tolerated_and_exit_ends_graph():
+    output = io.StringIO()
+    graph = ProcessGraph([python_process("sleeper", SLEEPER),
+                          python_process("optional", "import sys; sys.exit(5)", required=False),
+                          python_process("player", "import time; time.sleep(0.5)", exit_ends_graph=True)],
+                         output=output, colour=False, grace_s=0.2)
+    result = graph.run(timeout_s=30)
+    assert result.exit_code == 0 and result.reason == "graph ended"
+    assert result.returncodes["optional"] == 5 and result.returncodes["player"] == 0
+
+
+def test_timeout_and_sigkill_of_a_process_ignoring_sigint(tmp_path):
+    stubborn = ("import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                "print('ignoring', flush=True); time.sleep(60)")
+    graph = ProcessGraph([python_process("stubborn", stubborn)], output=io.StringIO(), colour=False,
+                         stop_grace_s=0.5, log_dir=tmp_path / "logs")
+    result = graph.run(timeout_s=1.0)
+    assert result.exit_code == 124 and result.killed == ["stubborn"]
+    assert result.returncodes["stubborn"] == -signal.SIGKILL
+    assert (tmp_path / "logs" / "stubborn.log").read_text() == "ignoring\n"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_ctrl_c_stops_every_process_group(tmp_path, ros_env):
+    graph = {"nodes": [{"name": f"demo{i}", "module": "demo_node"} for i in range(2)]}
+    module_dir = tmp_path / "mods"
+    module_dir.mkdir()
+    (module_dir / "demo_node.py").write_text(
+        "import os, time\ntry:\n    print('pid', os.getpid(), flush=True)\n    time.sleep(60)\n"
+        "except KeyboardInterrupt:\n    print('interrupted', flush=True)\n")
+    graph_file = tmp_path / "graph.yaml"
+    graph_file.write_text(yaml.safe_dump(graph))
+    env = dict(ros_env, PYTHONPATH=str(module_dir))
+    launcher = subprocess.Popen([PY, "-m", "cha_ros.launcher", str(graph_file)], cwd=REPO, env=env,
+                                stdout=subprocess.PIPE, text=True, start_new_session=True)
+    pids, lines = [], []
+    deadline = time.monotonic() + 20
+    while len(pids) < 2 and time.monotonic() < deadline:
+        line = launcher.stdout.readline()
+        lines.append(line)
+        match = re.match(r"\[(demo\d)\]\s+pid (\d+)", line)
+        if match:
+            pids.append(int(match.group(2)))
+    assert len(pids) == 2, lines
+    os.kill(launcher.pid, signal.SIGINT)
+    rest, _ = launcher.communicate(timeout=15)
+    assert launcher.returncode == 0
+    assert rest.count("interrupted") == 2 and "stopped by signal" in rest
+    assert not any(_alive(pid) for pid in pids)
+
+
+def test_bag_replayed_through_graph_is_recorded(tmp_path, ros_env):
+    from std_msgs.msg import String
+
+    from cha_ros.conversions import array_to_image
+    source = tmp_path / "source"
+    writer = BagWriter(source, {"/camera/image": ("sensor_msgs/msg/Image", "default"),
+                                "/echo": ("std_msgs/msg/String", "default"),
+                                "/avatar": ("std_msgs/msg/String", "latched")})
+    writer.write_message("/avatar", String(data="model v1"), 0)
+    for index in range(15):
+        writer.write_message("/camera/image", array_to_image(np.full((32, 32, 3), index, np.uint8)), index * 40_000_000)
+        writer.write_message("/echo", String(data=f"e{index}"), index * 40_000_000 + 1)
+    writer.close()
+    recorded = tmp_path / "recorded"
+    result = subprocess.run([PY, "-m", "cha_ros.cli", "launch", "graph_test_echo.yaml", "--bag", str(source),
+                             "--set", f"recorder.output={recorded}", "--timeout", "60"],
+                            cwd=REPO, env=ros_env, capture_output=True, text=True, timeout=90)
+    assert result.returncode == 0, result.stdout[-3000:]
+    assert "[bag_player]" in result.stdout and "[recorder]" in result.stdout
+    reader = BagReader(recorded)
+    assert reader.topics()["/avatar"] == ("std_msgs/msg/String", "latched")
+    messages = list(reader.messages())
+    assert [BagReader.deserialize(t, raw).data for topic, t, _, raw in messages if topic == "/avatar"] == ["model v1"]
+    assert [BagReader.deserialize(t, raw).data for topic, t, _, raw in messages if topic == "/echo"] == \
+        [f"e{index}" for index in range(15)]
+    images = [BagReader.deserialize(t, raw) for topic, t, _, raw in messages if topic == "/camera/image"]
+    assert [image.data[0] for image in images] == list(range(15))
+    # With --bag the recorder runs on the player's /clock: log times are bag times.
+    echo_times = [log_time for topic, _, log_time, _ in messages if topic == "/echo"]
+    assert abs(echo_times[-1] - echo_times[0] - 14 * 40_000_000) < 20_000_000

@@ -1,0 +1,167 @@
+"""Motion loading (CMU BVH, DeepMimic) and retargeting to SMPL-X."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
+
+from cha_core.body.motion import library  # noqa: E402
+from cha_core.body.motion.bvh import CMU_JOINT_MAP, load_bvh  # noqa: E402
+from cha_core.body.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic  # noqa: E402
+from cha_core.body.motion.retarget import (  # noqa: E402
+    CHAIN_BONES, SourceMotion, bone_angle_errors_deg, clip_joint_positions, joint_errors_mm,
+    quaternion_slerp, retarget)
+from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS  # noqa: E402
+
+CMU_CLIP = library.CMU_DIRECTORY / "scaled_131_01.bvh"
+needs_cmu = pytest.mark.skipif(not CMU_CLIP.is_file(), reason=f"real CMU data absent ({CMU_CLIP})")
+DEEPMIMIC_WALK = library.deepmimic_directory() / "humanoid3d_walk.txt"
+
+
+@pytest.fixture(scope="module")
+def cmu_source() -> SourceMotion:
+    return load_bvh(CMU_CLIP)
+
+
+@pytest.fixture(scope="module")
+def walk_source() -> SourceMotion:
+    return load_deepmimic(DEEPMIMIC_WALK)
+
+
+@pytest.fixture(scope="module")
+def anny_body():
+    """(skeleton, T-pose joints) of the default anny body."""
+    from cha_core.body.anny_backend import AnnyBody
+
+    return AnnyBody().skeleton(), library.anny_tpose_joints()
+
+
+def anny_positions(skeleton, clip) -> np.ndarray:
+    from cha_core.body.smplx_adapter import smplx_joint_positions
+
+    return smplx_joint_positions(skeleton, torch.as_tensor(clip.global_orient), torch.as_tensor(clip.body_pose),
+                                 transl=torch.as_tensor(clip.transl)).numpy()
+
+
+def test_slerp_follows_the_great_circle_and_the_short_arc():
+    start = Rotation.identity().as_quat()
+    end = Rotation.from_rotvec([0.0, 0.0, np.radians(170.0)]).as_quat()
+    middle = Rotation.from_quat(quaternion_slerp(start[None], end[None], np.array([0.5]))[0])
+    assert np.allclose(middle.as_rotvec(), [0.0, 0.0, np.radians(85.0)], atol=1e-9)
+    flipped = quaternion_slerp(start[None], -end[None], np.array([0.5]))[0]
+    assert np.allclose(Rotation.from_quat(flipped).as_rotvec(), [0.0, 0.0, np.radians(85.0)], atol=1e-9)
+    # Resampling a source interpolates on the great circle; Euler lerp would be 19.5 deg off.
+    turn = Rotation.from_euler("ZYX", [90.0, 90.0, 0.0], degrees=True)
+    source = SourceMotion("turn", ["root"], np.array([-1]), np.zeros((1, 3)),
+                          np.stack([start, turn.as_quat()])[:, None], np.zeros((2, 3)), np.array([0.0, 1.0]))
+    halfway = Rotation.from_quat(source.resample(2.0).rotations[1, 0])
+    assert np.degrees(halfway.magnitude()) == pytest.approx(60.0, abs=1e-9)
+    assert np.allclose(halfway.as_rotvec(), turn.as_rotvec() / 2, atol=1e-9)
+    euler_lerp = Rotation.from_euler("ZYX", [45.0, 45.0, 0.0], degrees=True)
+    assert np.degrees((halfway.inv() * euler_lerp).magnitude()) == pytest.approx(19.47, abs=0.01)
+
+
+@needs_cmu
+def test_bvh_loads_the_cmu_skeleton(cmu_source):
+    assert len(cmu_source.joint_names) == 31 and cmu_source.joint_names[0] == "Hips"
+    assert len(cmu_source.times) == 995
+    assert np.diff(cmu_source.times).mean() == pytest.approx(1 / 120, rel=1e-3)
+    knee = cmu_source.offsets[cmu_source.index("LeftKnee")]
+    assert np.linalg.norm(knee) == pytest.approx(0.4115, abs=1e-3)   # metres
+    assert 0.85 < cmu_source.root_positions[:, 1].mean() < 1.05      # y up, hips about 0.95 m high
+
+
+@needs_cmu
+def test_cmu_resamples_to_30_fps_and_tracks_the_source(cmu_source):
+    clip = retarget(cmu_source, CMU_JOINT_MAP)
+    assert clip.fps == 30.0 and clip.frame_count == 249
+    assert clip.body_pose.shape == (249, 21, 3) and clip.global_orient.shape == (249, 3)
+    for values in (clip.global_orient, clip.body_pose, clip.transl):
+        assert np.all(np.isfinite(values))
+    assert np.allclose(clip.transl[0], cmu_source.root_positions[0])
+    mean_mm, max_mm, _ = joint_errors_mm(clip_joint_positions(clip), clip.source_joints)
+    assert mean_mm < 15.0 and max_mm < 60.0
+    chain_angles = bone_angle_errors_deg(clip_joint_positions(clip), clip.source_joints)
+    assert chain_angles[np.asarray(CHAIN_BONES) - 1].max() < 0.05
+    params = clip.params(100)
+    assert params.body_pose.dtype == np.float32 and params.body_pose.shape == (21, 3)
+
+
+@needs_cmu
+def test_cmu_body_faces_its_walking_direction(cmu_source):
+    clip = retarget(cmu_source, CMU_JOINT_MAP)
+    velocity = np.gradient(clip.transl, axis=0) * clip.fps
+    horizontal = velocity[:, [0, 2]]
+    moving = np.linalg.norm(horizontal, axis=1) > 0.5
+    forward = Rotation.from_rotvec(clip.global_orient).apply([0.0, 0.0, 1.0])[:, [0, 2]]
+    cosine = np.sum(forward * horizontal, axis=1) / np.linalg.norm(forward, axis=1) / np.linalg.norm(horizontal, axis=1)
+    assert moving.sum() > 50 and np.median(cosine[moving]) > 0.8
+
+
+def test_deepmimic_walk_frames_axes_and_exact_fk(walk_source):
+    assert len(walk_source.joint_names) == 15 and len(walk_source.times) == 39
+    clip = retarget(walk_source, DEEPMIMIC_JOINT_MAP)
+    assert clip.frame_count == 39   # 38 steps of 0.033332 s
+    mean_mm, max_mm, _ = joint_errors_mm(clip_joint_positions(clip), clip.source_joints)
+    assert max_mm < 1e-3
+    # The walk heads along DeepMimic +x, which is SMPL-X +z (forward), and the body faces it.
+    travel = clip.transl[-1] - clip.transl[0]
+    assert travel[2] > 0.8 and abs(travel[0]) < 0.2
+    forward = Rotation.from_rotvec(clip.global_orient).apply([0.0, 0.0, 1.0])
+    assert forward[:, 2].mean() > 0.9
+    # The knee is a hinge about the body's lateral (x) axis.
+    knee = clip.body_pose[:, SMPLX_BODY_JOINTS.index("right_knee") - 1]
+    bent = np.linalg.norm(knee, axis=1) > 0.3
+    assert bent.any() and np.all(np.abs(knee[bent, 0]) / np.linalg.norm(knee[bent], axis=1) > 0.99)
+
+
+def test_rest_pose_retargets_to_the_zero_pose(walk_source):
+    rest = SourceMotion("rest", walk_source.joint_names, walk_source.parents, walk_source.offsets,
+                        np.tile([0.0, 0.0, 0.0, 1.0], (2, 15, 1)), np.zeros((2, 3)), np.array([0.0, 0.1]))
+    first = retarget(rest, DEEPMIMIC_JOINT_MAP)
+    same_rest = retarget(rest, DEEPMIMIC_JOINT_MAP, target_rest_joints=first.source_joints[0])
+    assert np.abs(same_rest.full_pose()).max() < 1e-9
+    # With the canonical T-pose the hanging arms turn the T-pose's +x upper arm straight down.
+    world = Rotation.from_rotvec(first.global_orient[0])
+    for joint in ("spine1", "spine2", "spine3", "left_collar", "left_shoulder"):
+        world = world * Rotation.from_rotvec(first.body_pose[0, SMPLX_BODY_JOINTS.index(joint) - 1])
+    assert np.allclose(world.apply([1.0, 0.0, 0.0]), [0.0, -1.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["cmu_131_01", "deepmimic_walk", "deepmimic_backflip"])
+def test_retargeted_anny_body_follows_the_source(name, anny_body):
+    if name.startswith("cmu") and not CMU_CLIP.is_file():
+        pytest.skip(f"real CMU data absent ({CMU_CLIP})")
+    skeleton, tpose = anny_body
+    clip = library.load_clip(name)
+    positions = anny_positions(skeleton, clip)
+    angles = bone_angle_errors_deg(positions, clip.source_joints)
+    # anny spreads the neck rotation over three bones, so its neck->head line bends a few degrees.
+    head = SMPLX_BODY_JOINTS.index("head")
+    exact = [bone for bone in CHAIN_BONES if bone != head]
+    assert angles[np.asarray(exact) - 1].max() < 0.05 and angles[head - 1] < 10.0
+    mean_mm, _, _ = joint_errors_mm(positions, clip.source_joints)
+    # What the differing proportions alone cost: the two T-poses compared the same way.
+    proportion_mm, _, _ = joint_errors_mm(tpose[None], clip.rest_joints[None])
+    assert mean_mm < proportion_mm + 20.0
+
+
+def test_library_lists_and_sorts_clips(capsys):
+    names = library.list_clips()
+    assert sum(name.startswith("deepmimic_") for name in names) == 15
+    if CMU_CLIP.is_file():
+        assert "cmu_131_01" in names
+    assert library.main(["list"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
+    speeds = [float(row[3]) for row in rows]
+    assert len(rows) == len(names) and speeds == sorted(speeds)
+    backflip = next(row for row in rows if row[0] == "deepmimic_backflip")
+    assert int(backflip[2]) == 53 and float(backflip[1]) == pytest.approx(1.73, abs=0.01)
+    with pytest.raises(KeyError):
+        library.load_clip("no_such_clip")
