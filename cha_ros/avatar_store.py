@@ -49,6 +49,8 @@ class AvatarStore(Node):
 
     def publish_file(self, path: str) -> None:
         try:
+            if Path(path).is_file() and not zipfile.is_zipfile(path):
+                raise ValueError("not a complete .npz (zip) archive: truncated, or another format")
             avatar = load_avatar(path)
         except AVATAR_FILE_ERRORS as error:
             self.diagnostics.drop("avatar file", f"cannot load {path}: {type(error).__name__}: {error}")

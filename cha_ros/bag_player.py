@@ -9,6 +9,7 @@ With publish_clock the bag time goes out on /clock, so nodes with use_sim_time f
 from __future__ import annotations
 
 import argparse
+import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -56,6 +57,26 @@ class PlaybackSchedule:
         return self.first_log_time_ns + int((wall_s - self.wall_start_s) * self.rate * 1e9)
 
 
+def has_leading_header(type_name: str) -> bool:
+    """True if the message type starts with a std_msgs/Header (its stamp can be rewritten in place)."""
+    fields = get_message(type_name).get_fields_and_field_types()
+    return next(iter(fields.items()), (None, None)) == ("header", "std_msgs/Header")
+
+
+def restamp_cdr(data: bytes, stamp_ns: int) -> bytes:
+    """Rewrite header.stamp of a CDR message that starts with a std_msgs/Header.
+
+    Layout: 4 bytes of encapsulation (byte 1: 0 big endian, 1 little endian), then
+    int32 sec and uint32 nanosec.
+    """
+    if len(data) < 12:
+        raise ValueError(f"CDR message of {len(data)} bytes has no header stamp")
+    order = "<" if data[1] & 1 else ">"
+    patched = bytearray(data)
+    struct.pack_into(f"{order}iI", patched, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+    return bytes(patched)
+
+
 class BagPlayer(Node):
     def __init__(self):
         super().__init__("bag_player")
@@ -66,11 +87,18 @@ class BagPlayer(Node):
                                            "seconds to wait after creating publishers (matching)"))
         self.publish_clock = declare(self, "publish_clock", True, "publish the bag time on /clock")
         self.exit_on_end = declare(self, "exit_on_end", True, "exit with code 0 at the end of the bag")
+        self.duration_s = float(declare(self, "duration_s", 0.0,
+                                        "stop playing after this many seconds (0 = play to the end, or "
+                                        "forever with loop)"))
+        self.restamp = declare(self, "restamp", False,
+                               "live-camera mode: header stamps become the wall-clock time at which the "
+                               "message is due (same original stamp -> same new stamp on every topic); "
+                               "use with publish_clock false")
         self.wait_timeout_s = float(declare(self, "wait_timeout_s", 10.0,
                                             "longest wait for the wait_for_subscribers topics, s"))
         selected = declare_string_list(self, "topics", "topics to replay (empty = all)")
         self.wait_for = declare_string_list(self, "wait_for_subscribers",
-                                            "topics that need a subscriber before playback starts")
+                                            "topics (`topic` or `topic:count`) that need subscribers before playback starts")
         if not self.bag_path:
             raise ValueError("parameter 'bag' is required")
         if not self.rate > 0.0:
@@ -88,6 +116,8 @@ class BagPlayer(Node):
                                          LATCHED if qos == "latched" else RELIABLE_QUEUE)
             for topic, (type_name, qos) in self.topics.items()}
         self.clock_publisher = self.create_publisher(Clock, "/clock", CLOCK_QOS) if self.publish_clock else None
+        self.restamped_topics = {topic for topic, (type_name, _) in self.topics.items()
+                                 if self.restamp and has_leading_header(type_name)}
         self.total = self._message_total()
         self.get_logger().info(f"bag {self.bag_path}: {len(self.topics)} topics, "
                                f"{self.total if self.total is not None else '?'} messages, rate {self.rate}")
@@ -112,28 +142,39 @@ class BagPlayer(Node):
         self.clock_publisher.publish(Clock(clock=ns_to_stamp(bag_time_ns)))
 
     def wait_for_subscribers(self) -> None:
-        deadline = time.monotonic() + self.wait_timeout_s
-        for topic in self.wait_for:
-            publisher = self.publishers_by_topic.get(topic)
-            if publisher is None:
-                self.get_logger().warning(f"wait_for_subscribers: {topic} is not played")
-                continue
-            while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
-                rclpy.spin_once(self, timeout_sec=0.05)
-            if publisher.get_subscription_count() == 0:
-                self.get_logger().warning(f"no subscriber on {topic} after {self.wait_timeout_s:.0f} s")
+        """Wait (bounded) until each `topic[:count]` of wait_for_subscribers has enough subscribers.
 
-    def play_once(self) -> int:
-        """Publish the whole bag once; returns the number of messages published."""
+        Any topic of the graph may be named, not only played ones: waiting for the recorder
+        and viewer to subscribe to a pipeline's outputs keeps them from missing its first frames.
+        """
+        deadline = time.monotonic() + self.wait_timeout_s
+        for entry in self.wait_for:
+            topic, _, count = entry.partition(":")
+            wanted = int(count) if count else 1
+            while self.count_subscribers(topic) < wanted and time.monotonic() < deadline:
+                rclpy.spin_once(self, timeout_sec=0.05)
+            if self.count_subscribers(topic) < wanted:
+                self.get_logger().warning(f"{topic}: {self.count_subscribers(topic)} of {wanted} subscribers "
+                                          f"after {self.wait_timeout_s:.0f} s; starting anyway")
+
+    def play_once(self, deadline_s: float) -> int:
+        """Publish the bag once (until the monotonic deadline); returns the number of messages published."""
         schedule = None
         published = 0
         last_report = time.monotonic()
         for topic, _, log_time_ns, data in self.reader.messages(list(self.topics)):
+            if time.monotonic() >= deadline_s:
+                break
             if schedule is None:
                 schedule = PlaybackSchedule(self.rate, log_time_ns, time.monotonic())
+                wall_offset_ns = time.time_ns() - int(schedule.wall_start_s * 1e9)
             self._wait(schedule.due_s(log_time_ns), schedule)
             if self.clock_publisher is not None:
                 self._publish_clock(log_time_ns)
+            if topic in self.restamped_topics:
+                original_ns = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+                due_s = schedule.due_s(original_ns[0] * 1_000_000_000 + original_ns[1])
+                data = restamp_cdr(data, int(due_s * 1e9) + wall_offset_ns)
             self.publishers_by_topic[topic].publish(bytes(data))
             published += 1
             if time.monotonic() - last_report >= 2.0:
@@ -146,10 +187,11 @@ class BagPlayer(Node):
     def run(self) -> int:
         self.wait_for_subscribers()
         self._wait(time.monotonic() + self.start_delay_s)
+        deadline_s = time.monotonic() + self.duration_s if self.duration_s > 0 else float("inf")
         while True:
-            published = self.play_once()
+            published = self.play_once(deadline_s)
             self.get_logger().info(f"end of bag: {published} messages published")
-            if not self.loop:
+            if not self.loop or time.monotonic() >= deadline_s:
                 break
         # Reliable messages still in flight when the process exits are lost: let them go out.
         self._wait(time.monotonic() + 0.5)

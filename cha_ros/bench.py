@@ -5,6 +5,8 @@ import importlib
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "render": ("cha_core.render.bench", "renderer ms per frame per channel set and resolution"),
+    "hps": ("cha_core.hps.evaluate", "image-based HPS: MPJPE (raw, Procrustes), PCK, yaw error, ms per frame"),
+    "latency": ("cha_ros.bench_latency", "graph latency at 30 Hz live input: per stage mean/p95, drops, serialization"),
 }
 
 

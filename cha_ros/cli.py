@@ -8,6 +8,7 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("cha_ros.demo", "replay bags/demo through the graph: out/demo.rrd, session bag, latency table"),
     "launch": ("cha_ros.launcher", "start a node graph from a graph YAML (own launcher)"),
     "play": ("cha_ros.bag_player", "replay a bag at its recorded timing (publishes /clock)"),
     "record": ("cha_ros.recorder", "record topics into a rosbag2 MCAP directory"),

@@ -1,8 +1,13 @@
 """Node `hps`: body parameters (cha_msgs/BodyParams) for every valid camera image.
 
-Backend 'replay' (the only one so far) publishes recorded parameters
-(`recorded/body_params`) re-stamped with the image they belong to; an image whose
-recorded parameters have not arrived yet waits briefly in a small pending buffer.
+Backends (parameter `backend`):
+- 'replay' publishes recorded parameters (`recorded/body_params`) re-stamped with the image
+  they belong to; an image whose recorded parameters have not arrived yet waits briefly in a
+  small pending buffer.
+- 'mediapipe' estimates them from the image (cha_core.hps.mediapipe_backend: MediaPipe Pose
+  landmarks fitted by the default anny body), in the camera optical frame; intrinsics come
+  from `camera/camera_info` when it is published (pinhole), else an assumed field of view
+  (weak perspective for square images). Frames without a detected person are dropped.
 """
 from __future__ import annotations
 
@@ -13,14 +18,14 @@ from collections import deque
 import numpy as np
 from cha_msgs.msg import BodyParams
 from rclpy.node import Node
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 
 from cha_core.hps import BodyEstimate, ReplayStore
 from cha_ros.conversions import body_params_from_msg, body_params_to_msg, image_to_array, stamp_to_ns
 from cha_ros.node_tools import (NEWEST_ONLY, RELIABLE_QUEUE, SENSOR_STREAM, Diagnostics, declare, guarded,
                                 run_node)
 
-BACKENDS = ("replay",)
+BACKENDS = ("replay", "mediapipe")
 CAMERA_QOS = {"reliable": NEWEST_ONLY, "best_effort": SENSOR_STREAM}
 
 
@@ -60,6 +65,20 @@ class HpsNode(Node):
             raise ValueError(f"unknown hps backend {backend!r} (available: {', '.join(BACKENDS)})")
         image_qos = camera_qos(declare(self, "camera_qos", "reliable",
                                        "QoS of camera/image_raw: reliable (newest only) or best_effort"))
+        self.diagnostics = Diagnostics(self)
+        self.published = 0
+        self.publisher = self.create_publisher(BodyParams, "body_params", NEWEST_ONLY)
+        # Every backend's parameters are declared, so one parameter file serves all backends.
+        self._init_replay(subscribe=backend == "replay")
+        mediapipe_config = self._mediapipe_config()
+        if backend == "replay":
+            on_image = self.on_image
+        else:
+            self._init_mediapipe(mediapipe_config)
+            on_image = self.on_image_mediapipe
+        self.create_subscription(Image, "camera/image_raw", guarded(self.diagnostics, "image", on_image), image_qos)
+
+    def _init_replay(self, subscribe: bool) -> None:
         self.tolerance_ns = int(1e6 * declare(self, "stamp_tolerance_ms", 1.0,
                                               "largest |image stamp - recorded stamp| that matches, ms"))
         self.wait_s = declare(self, "pending_wait_s", 0.5,
@@ -70,15 +89,54 @@ class HpsNode(Node):
         if pending_images < 1:
             raise ValueError(f"pending_images must be >= 1, got {pending_images}")
         self.pending: deque[tuple[int, object, float]] = deque(maxlen=pending_images)
-        self.diagnostics = Diagnostics(self)
-        self.published = 0
-        self.publisher = self.create_publisher(BodyParams, "body_params", NEWEST_ONLY)
-        self.create_subscription(Image, "camera/image_raw",
-                                 guarded(self.diagnostics, "image", self.on_image), image_qos)
+        if not subscribe:
+            return
         self.create_subscription(BodyParams, "recorded/body_params",
                                  guarded(self.diagnostics, "recorded body_params", self.on_recorded),
                                  RELIABLE_QUEUE)
         self.create_timer(0.05, self.expire_pending)
+
+    def _mediapipe_config(self):
+        from cha_core.hps.mediapipe_backend import HpsConfig
+
+        return HpsConfig(
+            model=declare(self, "mediapipe_model", "full", "MediaPipe pose model: lite, full or heavy"),
+            static_image_mode=declare(self, "static_image_mode", False,
+                                      "detect in every frame instead of tracking between frames"),
+            min_detection_confidence=declare(self, "min_detection_confidence", 0.5,
+                                             "MediaPipe person detection threshold, [0, 1]"),
+            keyframe_interval=declare(self, "keyframe_interval", 30,
+                                      "a full body fit every this many frames (warm-started between)"),
+            refit_rms_mm=declare(self, "refit_rms_mm", 60.0,
+                                 "a warm fit with a larger landmark residual (mm) is redone in full"),
+            assumed_vertical_fov_deg=declare(self, "assumed_vertical_fov_deg", 50.0,
+                                             "vertical field of view assumed without camera_info, degrees"))
+
+    def _init_mediapipe(self, config) -> None:
+        from cha_core.hps.mediapipe_backend import MediaPipeHps
+
+        self.camera_matrix: np.ndarray | None = None
+        self.estimator = MediaPipeHps(config)
+        self.create_subscription(CameraInfo, "camera/camera_info",
+                                 guarded(self.diagnostics, "camera_info", self.on_camera_info), NEWEST_ONLY)
+
+    def on_camera_info(self, msg: CameraInfo) -> None:
+        matrix = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+        if not np.all(np.isfinite(matrix)) or matrix[0, 0] <= 0 or matrix[1, 1] <= 0:
+            raise ValueError("camera_info K has no positive focal lengths")
+        self.camera_matrix = matrix
+
+    def on_image_mediapipe(self, msg: Image) -> None:
+        image = image_to_array(msg)
+        frame_id = msg.header.frame_id or "camera"
+        frame = self.estimator.estimate(image, intrinsics=self.camera_matrix, frame_id=frame_id)
+        if frame is None:
+            self.diagnostics.drop("image", f"no person detected in the image at stamp {stamp_to_ns(msg.header.stamp)} ns")
+            return
+        self.publisher.publish(estimate_to_msg(frame.estimate, msg.header.stamp))
+        self.published += 1
+        self.diagnostics.ok(published=self.published, detect_ms=round(frame.detect_ms, 1),
+                            fit_ms=round(frame.fit_ms, 1), full_fit=frame.full_fit)
 
     def on_recorded(self, msg: BodyParams) -> None:
         self.store.add(stamp_to_ns(msg.header.stamp), estimate_from_msg(msg))

@@ -50,6 +50,12 @@ class Recorder(Node):
         self.exclude = set(declare_string_list(self, "exclude", "topics never recorded")) | set(DEFAULT_EXCLUDE)
         self.max_duration_s = float(declare(self, "max_duration_s", 0.0,
                                             "stop after this many seconds (0 = unlimited)"))
+        log_clock = declare(self, "log_clock", "ros",
+                            "time written as each message's log time: 'ros' (the node clock, bag time "
+                            "under use_sim_time) or 'system' (wall-clock receive time, for latency analysis)")
+        if log_clock not in ("ros", "system"):
+            raise ValueError(f"log_clock must be 'ros' or 'system', got {log_clock!r}")
+        self.log_clock = self.get_clock() if log_clock == "ros" else Clock(clock_type=ClockType.SYSTEM_TIME)
         if not output:
             raise ValueError("parameter 'output' is required")
         self.bag = BagWriter(output)
@@ -92,7 +98,7 @@ class Recorder(Node):
         self.get_logger().info(f"recording {topic} [{type_name}] ({kind})")
 
     def on_message(self, topic: str, data: bytes) -> None:
-        self.bag.write(topic, data, self.get_clock().now().nanoseconds)
+        self.bag.write(topic, data, self.log_clock.now().nanoseconds)
 
     def destroy_node(self):
         self.bag.close()

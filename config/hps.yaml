@@ -2,7 +2,7 @@
 /**:
   ros__parameters:
     # Body estimator. 'replay' republishes recorded parameters (recorded/body_params)
-    # re-stamped with the matching camera image; it is the only backend so far.
+    # re-stamped with the matching camera image; 'mediapipe' estimates them from the image.
     backend: replay
     # QoS of camera/image_raw: 'reliable' (keep newest, as the project's own nodes and bag
     # replay publish) or 'best_effort' (camera drivers' sensor-data QoS).
@@ -15,3 +15,14 @@
     pending_images: 4
     # Recorded parameter sets kept for lookup (oldest stamps evicted): 20 s at 30 fps.
     replay_capacity: 600
+    # Backend 'mediapipe' (image-based; install with scripts/install_mediapipe.sh):
+    # pose model lite/full/heavy, per-frame detection instead of tracking, detection threshold,
+    # a full body fit every keyframe_interval frames (warm-started fits in between, redone in
+    # full when their landmark residual exceeds refit_rms_mm), and the vertical field of view
+    # assumed when no camera/camera_info is published.
+    mediapipe_model: full
+    static_image_mode: false
+    min_detection_confidence: 0.5
+    keyframe_interval: 30
+    refit_rms_mm: 60.0
+    assumed_vertical_fov_deg: 50.0

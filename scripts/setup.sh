@@ -12,6 +12,7 @@ export ANNY_CACHE_DIR=$ROOT/.cache/anny
 step() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 stamp_ok() { [ -f "$STAMPS/$1" ] && [ "$(cat "$STAMPS/$1")" = "$2" ]; }
 stamp_set() { mkdir -p "$STAMPS"; echo "$2" > "$STAMPS/$1"; }
+quiet_pip() { grep -v '^WARNING: Location' || true; }  # pipefail keeps pip's own status
 hash_of() { cat "$@" 2>/dev/null | sha256sum | cut -c1-16; }
 
 # 1. Debian packages (EGL/Mesa for the headless renderer).
@@ -34,10 +35,17 @@ fi
 REQ_HASH=$(hash_of requirements.txt pyproject.toml)
 if ! stamp_ok pip "$REQ_HASH"; then
   step "installing Python dependencies (about a minute)"
-  "$VENV/bin/pip" install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-  "$VENV/bin/pip" install -q -r requirements.txt
-  "$VENV/bin/pip" install -q --no-deps -e .
+  "$VENV/bin/pip" install -q --upgrade pip 2>&1 | quiet_pip
+  "$VENV/bin/pip" install -q -r requirements.txt 2>&1 | quiet_pip
+  "$VENV/bin/pip" install -q --no-deps -e . >/dev/null 2>&1 || "$VENV/bin/pip" install --no-deps -e .
   stamp_set pip "$REQ_HASH"
+fi
+
+# 2b. MediaPipe pose for the image-based HPS backend (installed without its numpy<2 pin).
+MP_HASH=$(hash_of scripts/install_mediapipe.sh requirements.txt)
+if ! stamp_ok mediapipe "$MP_HASH"; then
+  scripts/install_mediapipe.sh "$VENV"
+  stamp_set mediapipe "$MP_HASH"
 fi
 
 # 3. Custom messages, built with ament_cmake into the venv prefix.
@@ -66,10 +74,9 @@ if ! stamp_ok msgs "$MSG_HASH"; then
 fi
 
 # 4. Body model cache (anny builds its compact model data once, about 2 minutes).
-if ! stamp_ok anny "$(ls "$ANNY_CACHE_DIR" 2>/dev/null | grep -c compact)"; then
+if ! compgen -G "$ANNY_CACHE_DIR/v*/build_compact_model_data_*.safetensors" >/dev/null; then
   step "building the anny body-model cache in .cache/anny (one time, about 2 minutes)"
   "$VENV/bin/python" -m cha_core.body.anny_backend --build-cache
-  stamp_set anny "$(ls "$ANNY_CACHE_DIR" | grep -c compact)"
 fi
 
 # 5. Tool settings: no usage analytics from rerun.

@@ -95,16 +95,23 @@ def test_every_new_avatar_version_is_saved(rclpy_context, executor, tmp_path):
     assert avatar_file_name("a b", 3) == "a_b_v3.npz"
 
 
-@pytest.mark.parametrize("content", [None, b"not a zip file", b"PK\x03\x04truncated"])
-def test_missing_or_corrupt_file_reports_an_error_and_keeps_running(rclpy_context, executor, tmp_path, content):
+@pytest.mark.parametrize(("content", "reason"), [(None, "No such file"), (b"not a zip file", "not a complete .npz"),
+                                                 ("truncated", "truncated"), ("foreign", "KeyError")])
+def test_missing_or_corrupt_file_reports_an_error_and_keeps_running(rclpy_context, executor, tmp_path, content,
+                                                                    reason):
     path = tmp_path / "avatar.npz"
-    if content is not None:
+    if content == "truncated":
+        whole = save_avatar(make_arm_avatar(), tmp_path / "whole.npz").read_bytes()
+        path.write_bytes(whole[: len(whole) // 2])
+    elif content == "foreign":
+        np.savez(path, weights=np.zeros(3))
+    elif content is not None:
         path.write_bytes(content)
     store = _store(rclpy_context, executor, load=str(path), save_dir=str(tmp_path / "saved"))
     probe = _probe(rclpy_context, executor)
     errors = _diagnostic_errors(probe)
     assert spin_until(executor, lambda: errors), "no ERROR diagnostic for a bad avatar file"
-    assert "cannot load" in errors[0] and str(path) in errors[0]
+    assert "cannot load" in errors[0] and str(path) in errors[0] and reason in errors[0]
     assert store.diagnostics.dropped == 1
     # Still serving: a good avatar published by someone else is saved.
     publisher = probe.create_publisher(AvatarModel, "avatar", LATCHED)

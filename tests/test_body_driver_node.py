@@ -217,14 +217,19 @@ def test_marker_bytes_are_a_valid_marker_and_fast(clothed_avatar):
     colors = np.array([(c.r, c.g, c.b, c.a) for c in marker.colors])
     assert len(np.unique(colors, axis=0)) == 2  # body and one garment
 
-    start = time.perf_counter()
-    reference = Marker(type=Marker.TRIANGLE_LIST, points=marker.points, colors=marker.colors)
+    from geometry_msgs.msg import Point
     from rclpy.serialization import serialize_message
+    from std_msgs.msg import ColorRGBA
 
-    serialize_message(reference)
+    start = time.perf_counter()
+    reference = Marker(type=Marker.TRIANGLE_LIST)
+    reference.points = [Point(x=x, y=y, z=z) for x, y, z in points.tolist()]
+    reference.colors = [ColorRGBA(r=r, g=g, b=b, a=a) for r, g, b, a in colors.tolist()]
+    python_data = serialize_message(reference)
     python_ms = (time.perf_counter() - start) * 1e3
-    print(f"\nmarker of {builder.triangle_count} triangles: CDR build {np.median(timings):.2f} ms, "
-          f"through rclpy objects (serialisation only, Points already built) {python_ms:.1f} ms")
+    assert len(python_data) == len(data)
+    print(f"\nmarker of {builder.triangle_count} triangles: CDR bytes {np.median(timings):.2f} ms, "
+          f"through rclpy Point/ColorRGBA objects {python_ms:.0f} ms")
     assert np.median(timings) < 10.0
 
 

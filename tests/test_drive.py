@@ -6,9 +6,11 @@ import time
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from cha_core.avatar import Avatar, GarmentData, MeshData
-from cha_core.body.kinematics import Skeleton
+from cha_core.body.kinematics import Skeleton, axis_angle_to_matrix, linear_blend_skinning
+from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS, SmplxParams
 from cha_core.drive.mesh_ops import VertexNormals, face_subset, triangle_soup
 from cha_core.drive.poser import AvatarPoser, AvatarSkinner
 
@@ -206,8 +208,6 @@ def single_thread():
 
 
 def test_zero_pose_is_the_t_pose_shifted_by_transl(body_avatar):
-    from cha_core.body.smplx_layout import SmplxParams
-
     poser = AvatarPoser(body_avatar)
     body, garments = poser.pose(SmplxParams())
     skeleton, mesh = body_avatar.skeleton, body_avatar.body
@@ -228,8 +228,6 @@ def test_zero_pose_is_the_t_pose_shifted_by_transl(body_avatar):
 
 
 def test_elbow_bend_moves_only_forearm_and_hand(body_avatar):
-    from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS, SmplxParams
-
     poser = AvatarPoser(body_avatar)
     straight, _ = poser.pose(SmplxParams())
     bent_params = SmplxParams()
@@ -245,8 +243,6 @@ def test_elbow_bend_moves_only_forearm_and_hand(body_avatar):
 
 
 def test_garment_follows_the_posed_body(body_avatar):
-    from cha_core.body.smplx_layout import SmplxParams
-
     poser = AvatarPoser(body_avatar)
     params = SmplxParams(global_orient=np.array([0.0, 1.0, 0.0], np.float32),
                          transl=np.array([0.0, 0.0, 3.0], np.float32))
@@ -254,8 +250,6 @@ def test_garment_follows_the_posed_body(body_avatar):
     params.body_pose[5] = (0.2, 0.4, 0.0)     # spine2
     body, (top,) = poser.pose(params)
     top_mesh = body_avatar.garments[0].mesh
-    from scipy.spatial import cKDTree
-
     rest_index = cKDTree(body_avatar.body.vertices).query(top_mesh.vertices)[1]
     gap = np.linalg.norm(top - body[rest_index], axis=1)
     assert np.all(np.isfinite(top)) and top.dtype == np.float32
@@ -265,11 +259,9 @@ def test_garment_follows_the_posed_body(body_avatar):
 
 
 def test_sparse_skinning_matches_the_reference_lbs(body_avatar):
-    from cha_core.body.kinematics import linear_blend_skinning
-
     skeleton = body_avatar.skeleton
     generator = torch.Generator().manual_seed(3)
-    rotations = axis_angle(0.4 * torch.randn(1, skeleton.bone_count, 3, generator=generator))
+    rotations = axis_angle_to_matrix(0.4 * torch.randn(1, skeleton.bone_count, 3, generator=generator))
     translation = torch.tensor([[0.1, 0.2, 0.3]])
     body, _ = AvatarSkinner(body_avatar).skin(rotations, translation)
     mesh = body_avatar.body
@@ -280,15 +272,7 @@ def test_sparse_skinning_matches_the_reference_lbs(body_avatar):
     np.testing.assert_allclose(body, reference.numpy(), atol=2e-5)
 
 
-def axis_angle(vectors: torch.Tensor) -> torch.Tensor:
-    from cha_core.body.kinematics import axis_angle_to_matrix
-
-    return axis_angle_to_matrix(vectors)
-
-
 def test_pose_takes_under_5_ms_per_frame(body_avatar, single_thread):
-    from cha_core.body.smplx_layout import SmplxParams
-
     poser = AvatarPoser(body_avatar)
     params = SmplxParams()
     params.body_pose[:] = 0.2

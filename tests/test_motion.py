@@ -1,6 +1,7 @@
 """Motion loading (CMU BVH, DeepMimic) and retargeting to SMPL-X."""
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -134,22 +135,87 @@ def test_rest_pose_retargets_to_the_zero_pose(walk_source):
     assert np.allclose(world.apply([1.0, 0.0, 0.0]), [0.0, -1.0, 0.0], atol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["cmu_131_01", "deepmimic_walk", "deepmimic_backflip"])
+LIMBS: dict[str, list[tuple[str, str]]] = {
+    "upper arm": [("left_shoulder", "left_elbow"), ("right_shoulder", "right_elbow")],
+    "forearm": [("left_elbow", "left_wrist"), ("right_elbow", "right_wrist")],
+    "thigh": [("left_hip", "left_knee"), ("right_hip", "right_knee")],
+    "shin": [("left_knee", "left_ankle"), ("right_knee", "right_ankle")],
+    "spine": [("spine1", "spine2"), ("spine2", "spine3"), ("spine3", "neck")],
+    "neck": [("neck", "head")],
+}
+COLLAR_BONES = [SMPLX_BODY_JOINTS.index(side + "_shoulder") for side in ("left", "right")]
+
+
+def limb_angles_deg(points: np.ndarray, reference: np.ndarray) -> dict[str, np.ndarray]:
+    """Per limb, (T, bones) angles (deg) between its bones in points (T, 22, 3) and in reference."""
+    angles = {}
+    for limb, bones in LIMBS.items():
+        head = [SMPLX_BODY_JOINTS.index(start) for start, _ in bones]
+        tail = [SMPLX_BODY_JOINTS.index(end) for _, end in bones]
+        ours, theirs = points[:, tail] - points[:, head], reference[:, tail] - reference[:, head]
+        cross = np.linalg.norm(np.cross(ours, theirs), axis=-1)
+        angles[limb] = np.degrees(np.arctan2(cross, np.sum(ours * theirs, axis=-1)))
+    return angles
+
+
+@functools.lru_cache(maxsize=None)
+def anny_clip(name: str):
+    """(clip retargeted to the default anny body, anny's posed joints (T, 22, 3))."""
+    from cha_core.body.anny_backend import AnnyBody
+
+    clip = library.load_clip(name)
+    return clip, anny_positions(AnnyBody().skeleton(), clip)
+
+
+WALKS = ["cmu_131_01", "cmu_131_02", "deepmimic_walk", "deepmimic_backflip"]
+
+
+@pytest.mark.parametrize("name", WALKS)
 def test_retargeted_anny_body_follows_the_source(name, anny_body):
     if name.startswith("cmu") and not CMU_CLIP.is_file():
         pytest.skip(f"real CMU data absent ({CMU_CLIP})")
-    skeleton, tpose = anny_body
-    clip = library.load_clip(name)
-    positions = anny_positions(skeleton, clip)
+    _, tpose = anny_body
+    clip, positions = anny_clip(name)
+    # Every limb bone of anny points where the source's does, whatever the proportions.
+    for limb, angles in limb_angles_deg(positions, clip.source_joints).items():
+        assert angles.mean(axis=0).max() < 5.0 and angles.max() < 15.0, (limb, angles.mean(axis=0), angles.max())
+    # Chain bones are exact, except the collar bones, which keep anny's own clavicle direction.
     angles = bone_angle_errors_deg(positions, clip.source_joints)
-    # anny spreads the neck rotation over three bones, so its neck->head line bends a few degrees.
-    head = SMPLX_BODY_JOINTS.index("head")
-    exact = [bone for bone in CHAIN_BONES if bone != head]
-    assert angles[np.asarray(exact) - 1].max() < 0.05 and angles[head - 1] < 10.0
+    exact = [bone for bone in CHAIN_BONES if bone not in COLLAR_BONES]
+    assert angles[np.asarray(exact) - 1].max() < 0.05
     mean_mm, _, _ = joint_errors_mm(positions, clip.source_joints)
     # What the differing proportions alone cost: the two T-poses compared the same way.
     proportion_mm, _, _ = joint_errors_mm(tpose[None], clip.rest_joints[None])
     assert mean_mm < proportion_mm + 20.0
+
+
+@pytest.mark.parametrize("name, walk_frames", [("cmu_131_01", slice(140, 181)), ("cmu_131_02", slice(70, 281)),
+                                               ("deepmimic_walk", slice(None))])
+def test_walking_arms_hang_with_plausible_shoulder_rotations(name, walk_frames):
+    if name.startswith("cmu") and not CMU_CLIP.is_file():
+        pytest.skip(f"real CMU data absent ({CMU_CLIP})")
+    clip, positions = anny_clip(name)
+    pose = clip.body_pose[walk_frames]
+    for side, sign in (("left", -1.0), ("right", 1.0)):
+        collar = pose[:, SMPLX_BODY_JOINTS.index(side + "_collar") - 1]
+        shoulder = pose[:, SMPLX_BODY_JOINTS.index(side + "_shoulder") - 1]
+        elbow = pose[:, SMPLX_BODY_JOINTS.index(side + "_elbow") - 1]
+        # Hanging arms: the shoulder turns the T-pose arm down about z (left -z, right +z), the
+        # collar barely moves (the clavicle shrug of a bone-matched collar was ~60 deg).
+        assert np.linalg.norm(collar, axis=1).max() < 0.35
+        assert 1.0 < sign * shoulder[:, 2].mean() < 1.7
+        assert np.median(np.linalg.norm(shoulder, axis=1)) < 1.8
+        # The elbow is a hinge about the T-pose's vertical axis (the forearm bends forward).
+        bent = np.linalg.norm(elbow, axis=1) > 0.3
+        assert bent.sum() > 5 and np.all(sign * elbow[bent, 1] / np.linalg.norm(elbow[bent], axis=1) > 0.99)
+        shoulder_y = positions[:, SMPLX_BODY_JOINTS.index(side + "_shoulder"), 1]
+        wrist_y = positions[:, SMPLX_BODY_JOINTS.index(side + "_wrist"), 1]
+        assert np.mean(wrist_y[walk_frames] < shoulder_y[walk_frames]) > 0.9
+        # Over the whole clip anny raises a hand exactly as often as the source does.
+        source = clip.source_joints
+        source_below = source[:, SMPLX_BODY_JOINTS.index(side + "_wrist"), 1] < \
+            source[:, SMPLX_BODY_JOINTS.index(side + "_shoulder"), 1]
+        assert abs(np.mean(wrist_y < shoulder_y) - np.mean(source_below)) < 0.03
 
 
 def test_library_lists_and_sorts_clips(capsys):
@@ -165,3 +231,19 @@ def test_library_lists_and_sorts_clips(capsys):
     assert int(backflip[2]) == 53 and float(backflip[1]) == pytest.approx(1.73, abs=0.01)
     with pytest.raises(KeyError):
         library.load_clip("no_such_clip")
+
+
+def test_hinge_axis_and_twist_put_the_flexion_axis_on_the_source_elbow():
+    from cha_core.body.motion.retarget import hinge_axis, minimal_rotation, twist_to_hinge
+
+    axis = np.array([-np.sqrt(0.75), 0.0, 0.5])   # CMU's left elbow: 30 deg off the lateral axis
+    angles = np.radians(np.linspace(5.0, 110.0, 20))[:, None]
+    assert np.allclose(hinge_axis(Rotation.from_rotvec(angles * axis).as_quat()), axis, atol=1e-9)
+    assert np.allclose(hinge_axis(Rotation.from_rotvec(-angles * axis).as_quat()), -axis, atol=1e-9)
+    assert hinge_axis(Rotation.from_rotvec(np.radians(5.0) * angles / angles.max() * axis).as_quat()) is None
+    # T-pose left arm (+x, flexing about -y) onto a hanging source arm (-y) flexing about `axis`.
+    bone, down = np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])
+    aligned = twist_to_hinge(minimal_rotation(bone, down), bone, down, axis)
+    assert np.allclose(aligned @ bone, down, atol=1e-12)
+    assert np.allclose(aligned @ np.array([0.0, -1.0, 0.0]), axis, atol=1e-12)
+    assert np.allclose(twist_to_hinge(np.eye(3), bone, down, None), np.eye(3))

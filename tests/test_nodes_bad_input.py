@@ -175,8 +175,8 @@ def test_hps_node_drops_bad_input_and_keeps_publishing(rclpy_context):
 
 
 def test_hps_node_rejects_unknown_backend(rclpy_context):
-    with pytest.raises(ValueError, match="unknown hps backend 'mediapipe'"):
-        HpsNode(context=rclpy_context, parameter_overrides=[Parameter("backend", value="mediapipe")])
+    with pytest.raises(ValueError, match="unknown hps backend 'no_such_backend'"):
+        HpsNode(context=rclpy_context, parameter_overrides=[Parameter("backend", value="no_such_backend")])
 
 
 def test_frame_selector_drops_bad_input_and_publishes_keyframes(rclpy_context):

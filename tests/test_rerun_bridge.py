@@ -17,7 +17,6 @@ from cha_ros.conversions import array_to_image, avatar_frame_to_msg, avatar_to_m
     ns_to_stamp
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY
 from cha_ros.rerun_bridge import RerunBridge, downscale
-from conftest import REPO
 from test_drive import make_arm_avatar
 
 AvatarModel = get_message("cha_msgs/AvatarModel")

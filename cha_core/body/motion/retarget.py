@@ -12,10 +12,17 @@ Pipeline (all rotations float64):
    - chain joint (one child c): G_k = W_s(t) · A_k, where s is the source frame that
      carries the bone k→c and A_k the rest alignment, the smallest rotation taking
      the SMPL-X T-pose bone direction to the source's rest bone direction (this
-     absorbs A-pose / I-pose / splayed-leg rests). A final swing makes G_k point the
-     bone exactly along the source bone of this frame, keeping the source's twist.
-   - branch joint (several children: pelvis, spine3): the least-squares rotation
-     (Kabsch) taking the source's rest child offsets to this frame's child offsets.
+     absorbs A-pose / I-pose / splayed-leg rests); for the upper arm and forearm A_k also
+     turns about the bone so that the target's elbow flexion axis lands on the source
+     elbow's (ELBOW_HINGE_OF). A final swing makes G_k point the bone exactly along the
+     source bone of this frame, keeping the source's twist.
+   - collar (RIGID_REST_JOINTS): G_k = W_s(t) · A_parent; the source's clavicle rotation
+     carries over and the bone keeps the target's own rest direction relative to spine3.
+   - branch joint (several children: pelvis, spine3): K(t) · A_k, K(t) the least-squares
+     rotation (Kabsch) taking the source's rest child offsets to this frame's and A_k the
+     Kabsch fit of the target's rest child directions to the source's, exact on the bone to
+     the next spine joint (BRANCH_PRIMARY_CHILD); at spine3 a final swing points that bone
+     exactly along the source's (SWUNG_BRANCH_JOINTS).
    - leaf joint (head, feet, wrists): W_s(t) · A_parent, the frame of a named source
      joint with its parent bone's rest alignment.
 5. Parent-relative SMPL-X rotations R_k = G_parent(k)ᵀ G_k as axis-angle;
@@ -53,6 +60,26 @@ CANONICAL_TPOSE_DIRECTIONS: dict[str, tuple[float, float, float]] = {
 """SMPL-X T-pose bone directions (joint -> its only child) used when no target body's
 rest joints are given: legs straight down, feet forward and 24 deg down, spine and neck
 up, collars and arms horizontal along ±x."""
+
+RIGID_REST_JOINTS: tuple[str, ...] = ("left_collar", "right_collar")
+"""Chain joints whose rotation is carried over from the source frame instead of pointing their bone
+along the source's: where a rig puts its clavicle joint is a matter of definition (anny's
+collar->shoulder bone points 35 deg down, CMU's 26 deg up, DeepMimic has none), so matching that
+bone would turn the collar by ~60 deg and make the shoulder undo it."""
+
+ELBOW_HINGE_OF: dict[str, str] = {"left_shoulder": "left_elbow", "left_elbow": "left_elbow",
+                                  "right_shoulder": "right_elbow", "right_elbow": "right_elbow"}
+"""Arm bones whose rest alignment also fixes the twist about the bone: the target's elbow flexion
+axis goes onto the source elbow's (read from its motion). A rig whose rest elbow frame is turned
+about the arm (CMU's by 30 deg) otherwise leaves that turn as upper-arm twist."""
+
+BRANCH_PRIMARY_CHILD: dict[str, str] = {"pelvis": "spine1", "spine3": "neck"}
+"""The child of each branch joint (the spine's next joint) whose rest bone the alignment matches exactly."""
+
+SWUNG_BRANCH_JOINTS: tuple[str, ...] = ("spine3",)
+"""Branch joints turned in every frame so that the primary bone points exactly along the source's.
+Not the pelvis: a source whose lower back bends at the hip joint centre (CMU's lowerback) would then
+tilt the hip line and shift the legs (by up to 6 cm on cmu_131_01)."""
 
 
 @dataclass
@@ -279,6 +306,47 @@ def kabsch_rotation(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return u @ correction @ vt
 
 
+def hinge_axis(rotations: np.ndarray) -> np.ndarray | None:
+    """Flexion axis (3,) of a hinge-like joint from its local quaternions (F, 4) (x, y, z, w).
+
+    The dominant direction of the rotation vectors, signed so that the mean flexion is positive;
+    None when the joint hardly bends (below 10 deg in every frame) and so shows no axis.
+    """
+    rotvecs = Rotation.from_quat(rotations).as_rotvec()
+    if np.linalg.norm(rotvecs, axis=1).max() < np.radians(10.0):
+        return None
+    _, vectors = np.linalg.eigh(rotvecs.T @ rotvecs)
+    axis = vectors[:, -1]
+    return axis if np.mean(rotvecs @ axis) >= 0 else -axis
+
+
+def twist_to_hinge(alignment: np.ndarray, target_direction: np.ndarray, source_bone: np.ndarray,
+                   source_hinge: np.ndarray | None) -> np.ndarray:
+    """A bone's rest alignment (3, 3) turned about the source bone so that the target's elbow
+    flexion axis (target_direction x forward: the forearm bends forward) lands on source_hinge.
+
+    Returns alignment unchanged where either axis is undefined (no hinge, bone along forward, or a
+    hinge parallel to the bone).
+    """
+    bone = _unit_rows(source_bone)
+    target_hinge = np.cross(target_direction, [0.0, 0.0, 1.0])
+    if source_hinge is None or np.linalg.norm(target_hinge) < 1e-6:
+        return alignment
+    current = alignment @ target_hinge
+    current = current - np.dot(current, bone) * bone
+    wanted = source_hinge - np.dot(source_hinge, bone) * bone
+    if np.linalg.norm(current) < 1e-6 or np.linalg.norm(wanted) < 1e-6:
+        return alignment
+    angle = np.arctan2(np.dot(bone, np.cross(current, wanted)), np.dot(current, wanted))
+    return Rotation.from_rotvec(angle * bone).as_matrix() @ alignment
+
+
+def _unit_rows(vectors: np.ndarray) -> np.ndarray:
+    """vectors (..., 3) scaled to unit length (zero rows stay zero)."""
+    lengths = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    return vectors / np.maximum(lengths, 1e-12)
+
+
 def anchor_offsets(source: SourceMotion, joint_map: JointMap) -> tuple[np.ndarray, np.ndarray]:
     """Frame index (22,) and offset in that frame (22, 3) of every SMPL-X joint anchor."""
     rest = source.rest_positions()
@@ -331,7 +399,13 @@ def retarget(source: SourceMotion, joint_map: JointMap, fps: float = OUTPUT_FPS,
     alignment = np.tile(np.eye(3), (joint_count, 1, 1))
     for k, joint in enumerate(SMPLX_BODY_JOINTS):
         children = _CHILDREN[k]
-        if len(children) == 1:
+        if joint in RIGID_REST_JOINTS:
+            child = children[0]
+            alignment[k] = alignment[SMPLX_BODY_PARENTS[k]]
+            rest_joints[child] = rest_joints[k] + alignment[k].T @ (rest_anchor[child] - rest_anchor[k])
+            carrier = _carrying_frame(motion, anchor_frame[child], anchor_offset[child])
+            global_rot[:, k] = world_rot[:, carrier] @ alignment[k]
+        elif len(children) == 1:
             child = children[0]
             source_bone = rest_anchor[child] - rest_anchor[k]
             if target_rest_joints is not None:
@@ -340,6 +414,10 @@ def retarget(source: SourceMotion, joint_map: JointMap, fps: float = OUTPUT_FPS,
                 target_direction = np.asarray(CANONICAL_TPOSE_DIRECTIONS[joint], np.float64)
             target_direction = target_direction / max(np.linalg.norm(target_direction), 1e-12)
             alignment[k] = minimal_rotation(target_direction, source_bone)
+            if joint in ELBOW_HINGE_OF:
+                hinge_source = anchor_frame[SMPLX_BODY_JOINTS.index(ELBOW_HINGE_OF[joint])]
+                alignment[k] = twist_to_hinge(alignment[k], target_direction, source_bone,
+                                              hinge_axis(motion.rotations[:, hinge_source]))
             rest_joints[child] = rest_joints[k] + np.linalg.norm(source_bone) * target_direction
             carrier = _carrying_frame(motion, anchor_frame[child], anchor_offset[child])
             first_guess = world_rot[:, carrier] @ alignment[k]
@@ -347,8 +425,20 @@ def retarget(source: SourceMotion, joint_map: JointMap, fps: float = OUTPUT_FPS,
             global_rot[:, k] = swing @ first_guess
         elif children:
             rest_vectors = rest_anchor[children] - rest_anchor[k]
-            rest_joints[children] = rest_joints[k] + rest_vectors
-            global_rot[:, k] = kabsch_rotation(rest_vectors, joints[:, children] - joints[:, k:k + 1])
+            primary = children.index(SMPLX_BODY_JOINTS.index(BRANCH_PRIMARY_CHILD[joint]))
+            if target_rest_joints is not None:
+                target_vectors = target_rest_joints[children] - target_rest_joints[k]
+                fit = kabsch_rotation(_unit_rows(target_vectors), _unit_rows(rest_vectors)[None])[0]
+                alignment[k] = minimal_rotation(fit @ target_vectors[primary], rest_vectors[primary]) @ fit
+            # A_k takes the target's primary bone exactly onto the source's, so the primary child's
+            # rest offset is the target's direction with the source's length, as for chain joints.
+            rest_joints[children] = rest_joints[k] + rest_vectors @ alignment[k]
+            global_rot[:, k] = kabsch_rotation(rest_vectors, joints[:, children] - joints[:, k:k + 1]) @ alignment[k]
+            if joint in SWUNG_BRANCH_JOINTS:
+                # Point the primary bone exactly along this frame's source bone.
+                primary_rest = rest_vectors[primary] @ alignment[k]
+                global_rot[:, k] = minimal_rotation(global_rot[:, k] @ primary_rest,
+                                                    joints[:, children[primary]] - joints[:, k]) @ global_rot[:, k]
         else:
             alignment[k] = alignment[SMPLX_BODY_PARENTS[k]]
             orientation = motion.index(joint_map.anchors[joint].orientation)

@@ -1,0 +1,260 @@
+"""`python -m cha_core.hps.evaluate` (`cha bench hps`): the MediaPipe HPS backend on rendered frames.
+
+Frames: the default anny body (skin only, no garments) posed by real motion clips, rendered by
+cha_core.render with a seeded AppearanceSampler from an orbit camera at several yaws (pinhole,
+512x512, 40° vertical FOV, 3 m), ground truth = the SMPL-X joints and the body's yaw in the
+camera frame. Each (clip, yaw) sequence runs as video (tracking, warm-started fits between
+keyframes). Reported: detection rate; MPJPE in mm of the fitted joints (pelvis-aligned, and
+after Procrustes) and of the raw landmark->SMPL-X mapping; PCK@50 mm (after Procrustes);
+yaw error; ms/frame of detection, full fits and warm fits. Writes out/bench/hps.png (errors
+per yaw, one rendered frame with the fit overlaid) and out/bench/hps_messi.png (the fitted
+body on opencv-doc's messi5.jpg) plus hps_astronaut.png (skimage.data.astronaut()).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cha_core.body.smplx_layout import SmplxParams
+from cha_core.hps.fitting import landmarks_to_smplx, mpjpe_mm, procrustes_aligned
+from cha_core.selection.yaw import wrap_angle, yaw_from_global_orient
+
+MESSI = Path("/usr/share/doc/opencv-doc/examples/data/messi5.jpg")
+DEFAULT_CLIPS = ("deepmimic_walk", "deepmimic_dance_a", "deepmimic_punch")
+DEFAULT_YAWS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, -90.0)
+BODY_CENTRE = np.array([0.0, -0.1, 0.0])
+"""Orbit target (canonical frame, pelvis at the origin): a little below the pelvis."""
+
+
+@dataclass
+class RenderedFrame:
+    """A rendered frame with ground truth in the camera optical frame: joints (22, 3), yaw (rad)."""
+
+    image: np.ndarray
+    joints: np.ndarray
+    yaw: float
+    intrinsics: np.ndarray
+
+
+class BodyScene:
+    """Renders the default anny body posed by SMPL-X parameters (skin only)."""
+
+    def __init__(self, seed: int = 0):
+        from cha_core.body.body_avatar import make_body_avatar
+        from cha_core.drive.poser import AvatarPoser
+        from cha_core.render import AppearanceSampler, Renderer
+
+        self.avatar = make_body_avatar(None, "hps-eval")
+        self.poser = AvatarPoser(self.avatar)
+        self.renderer = Renderer()
+        self.sampler = AppearanceSampler(seed)
+
+    def close(self) -> None:
+        self.renderer.release()
+
+    def render(self, params: SmplxParams, yaw: float, size: int = 512, distance: float = 3.0) -> RenderedFrame:
+        import torch
+
+        from cha_core.body.smplx_adapter import smplx_joint_positions
+        from cha_core.render import Mesh, orbit_camera
+
+        body, _ = self.poser.pose(params)
+        camera = orbit_camera(BODY_CENTRE + params.transl, yaw, distance, size, size)
+        output = self.renderer.render([Mesh(body, self.avatar.body.faces, two_sided=False)], camera,
+                                      self.sampler.sample(), channels=("rgb",))
+        tensor = lambda value: torch.as_tensor(np.asarray(value, np.float64))[None]
+        joints = smplx_joint_positions(self.avatar.skeleton, tensor(params.global_orient), tensor(params.body_pose),
+                                       transl=tensor(params.transl))[0].numpy()
+        rotation = camera.rotation @ Rotation.from_rotvec(params.global_orient).as_matrix()
+        yaw_camera = yaw_from_global_orient(Rotation.from_matrix(rotation).as_rotvec(), "camera")
+        return RenderedFrame(output.rgb, camera.to_camera(joints), yaw_camera, np.asarray(camera.intrinsics))
+
+
+def pck(points: np.ndarray, reference: np.ndarray, threshold_mm: float = 50.0) -> float:
+    """Fraction of joints within threshold after Procrustes alignment."""
+    aligned = procrustes_aligned(points, reference)
+    return float(np.mean(1000.0 * np.linalg.norm(aligned - reference, axis=1) < threshold_mm))
+
+
+def posed_mesh_pixels(backend, frame) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 2) pixels of the fitted default body's mesh and its faces, for overlays."""
+    from cha_core.drive.poser import AvatarPoser
+    from cha_core.hps.mediapipe_backend import project
+
+    if not hasattr(backend, "_overlay_poser"):
+        from cha_core.body.body_avatar import make_body_avatar
+
+        backend._overlay_poser = AvatarPoser(make_body_avatar(None, "hps-overlay"))
+    poser = backend._overlay_poser
+    vertices, _ = poser.pose(frame.estimate.params)
+    return project(np.asarray(vertices, np.float64), frame.intrinsics_used), poser.avatar.body.faces
+
+
+def draw_overlay(axis, image: np.ndarray, backend, frame, title: str) -> None:
+    """Image with the fitted body's projected mesh (wireframe) and fitted/detected landmarks."""
+    from matplotlib.collections import PolyCollection
+
+    axis.imshow(image)
+    if frame is not None:
+        pixels, faces = posed_mesh_pixels(backend, frame)
+        triangles = pixels[faces[::4]]
+        triangles = triangles[np.all(np.isfinite(triangles), axis=(1, 2))]
+        axis.add_collection(PolyCollection(triangles, facecolors=(0.1, 0.6, 1.0, 0.08),
+                                           edgecolors=(0.1, 0.5, 1.0, 0.25), linewidths=0.2))
+        axis.plot(frame.projected[:, 0], frame.projected[:, 1], "o", ms=3, color="yellow", label="fitted")
+        axis.plot(frame.detection.image[:, 0], frame.detection.image[:, 1], "+", ms=4, color="red",
+                  label="MediaPipe")
+        axis.legend(loc="lower right", fontsize=6)
+    axis.set_title(title, fontsize=8)
+    axis.set_xlim(0, image.shape[1])
+    axis.set_ylim(image.shape[0], 0)
+    axis.axis("off")
+
+
+def run_photo(backend, image: np.ndarray, path: Path, title: str):
+    """Fit one photo (static image mode semantics: a fresh full fit) and save the overlay PNG."""
+    import matplotlib.pyplot as plt
+
+    backend.reset()
+    frame = backend.estimate(image)
+    figure, axis = plt.subplots(figsize=(7, 7 * image.shape[0] / image.shape[1]))
+    label = "no person detected" if frame is None else (
+        f"{title}: fit rms {frame.fit.rms_mm:.0f} mm, detect {frame.detect_ms:.0f} ms, fit {frame.fit_ms:.1f} ms")
+    draw_overlay(axis, image, backend, frame, label)
+    figure.tight_layout()
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
+    return frame
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cha bench hps", description=__doc__.splitlines()[0])
+    parser.add_argument("--clips", nargs="+", default=list(DEFAULT_CLIPS), help="motion clips (cha motion list)")
+    parser.add_argument("--yaws", nargs="+", type=float, default=list(DEFAULT_YAWS_DEG), help="camera yaws, degrees")
+    parser.add_argument("--frames", type=int, default=12, help="frames per (clip, yaw) sequence")
+    parser.add_argument("--stride", type=int, default=2, help="clip frames between rendered frames")
+    parser.add_argument("--model", default="full", choices=("lite", "full", "heavy"), help="MediaPipe pose model")
+    parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output directory")
+    args = parser.parse_args(argv)
+    if args.frames < 1 or args.stride < 1:
+        parser.error("--frames and --stride must be >= 1")
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tqdm import tqdm
+
+    from cha_core.body.motion.library import load_clip
+    from cha_core.hps.mediapipe_backend import HpsConfig, MediaPipeHps
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    scene = BodyScene()
+    backend = MediaPipeHps(HpsConfig(model=args.model))
+    rows = []
+    example = None
+    sequences = [(clip, yaw) for clip in args.clips for yaw in args.yaws]
+    clips = {name: load_clip(name) for name in args.clips}
+    for clip_name, yaw_deg in tqdm(sequences, desc="hps bench"):
+        clip = clips[clip_name]
+        backend.reset()
+        for step in range(args.frames):
+            index = (step * args.stride) % clip.frame_count
+            params = clip.params(index)
+            params.transl = np.zeros(3, np.float32)
+            rendered = scene.render(params, np.deg2rad(yaw_deg))
+            frame = backend.estimate(rendered.image, intrinsics=rendered.intrinsics)
+            row = {"clip": clip_name, "yaw": yaw_deg, "detected": frame is not None}
+            if frame is not None:
+                fitted = frame.fit.joints
+                mapped, _ = landmarks_to_smplx(frame.detection.world, frame.detection.visibility,
+                                               backend.keypoint_model)
+                reference = rendered.joints
+                yaw_fit = yaw_from_global_orient(frame.estimate.params.global_orient, "camera")
+                row.update(mpjpe=mpjpe_mm(fitted, reference), pa_mpjpe=mpjpe_mm(fitted, reference, True),
+                           mapped_mpjpe=mpjpe_mm(mapped * frame.fit.scale, reference),
+                           mapped_pa=mpjpe_mm(mapped, reference, True), pck=pck(fitted, reference),
+                           yaw_error=abs(np.rad2deg(wrap_angle(yaw_fit - rendered.yaw))),
+                           detect_ms=frame.detect_ms, fit_ms=frame.fit_ms, full=frame.full_fit,
+                           transl_error=1000.0 * float(np.linalg.norm(frame.estimate.params.transl
+                                                                      - (reference[0]))))
+                if example is None and yaw_deg == 45.0:
+                    example = (rendered.image, frame)
+            rows.append(row)
+    scene.close()
+
+    detected = [row for row in rows if row["detected"]]
+    print(f"\nMediaPipe HPS ({args.model}) on {len(rows)} rendered frames "
+          f"({len(args.clips)} clips x {len(args.yaws)} yaws x {args.frames}), anny body without garments")
+    print(f"detection rate: {len(detected)}/{len(rows)} = {len(detected) / max(len(rows), 1):.0%}")
+    header = f"{'yaw':>6} {'det':>5} {'MPJPE':>7} {'PA-MPJPE':>9} {'map MPJPE':>10} {'map PA':>7} " \
+             f"{'PCK50':>6} {'yaw err':>8} {'transl':>7}"
+    print(header)
+    per_yaw = {}
+    for yaw in args.yaws:
+        subset = [row for row in rows if row["yaw"] == yaw]
+        found = [row for row in subset if row["detected"]]
+        per_yaw[yaw] = found
+        if not found:
+            print(f"{yaw:>6.0f} {0:>5} {'-':>7}")
+            continue
+        mean = lambda key: float(np.mean([row[key] for row in found]))
+        print(f"{yaw:>6.0f} {len(found):>2}/{len(subset):<2} {mean('mpjpe'):>7.1f} {mean('pa_mpjpe'):>9.1f} "
+              f"{mean('mapped_mpjpe'):>10.1f} {mean('mapped_pa'):>7.1f} {mean('pck'):>6.2f} "
+              f"{np.median([row['yaw_error'] for row in found]):>7.1f}° {mean('transl_error'):>6.0f}")
+    if detected:
+        mean = lambda key, rows_=detected: float(np.mean([row[key] for row in rows_]))
+        print(f"{'all':>6} {len(detected):>5} {mean('mpjpe'):>7.1f} {mean('pa_mpjpe'):>9.1f} "
+              f"{mean('mapped_mpjpe'):>10.1f} {mean('mapped_pa'):>7.1f} {mean('pck'):>6.2f} "
+              f"{np.median([row['yaw_error'] for row in detected]):>7.1f}° {mean('transl_error'):>6.0f}")
+        full = [row for row in detected if row["full"]]
+        warm = [row for row in detected if not row["full"]]
+        print("MPJPE/PA-MPJPE mm (pelvis-aligned / Procrustes); 'map' = landmark->SMPL-X table without fit; "
+              "yaw err = median |yaw error|; transl = pelvis position error, mm")
+        print(f"ms/frame: detection {np.median([row['detect_ms'] for row in detected]):.1f} (median), "
+              f"full fit {np.median([row['fit_ms'] for row in full]) if full else float('nan'):.1f} ({len(full)}), "
+              f"warm fit {np.median([row['fit_ms'] for row in warm]) if warm else float('nan'):.1f} ({len(warm)})")
+
+    figure, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    yaws = [yaw for yaw in args.yaws if per_yaw[yaw]]
+    for key, label in (("mpjpe", "MPJPE"), ("pa_mpjpe", "PA-MPJPE"), ("mapped_pa", "landmarks PA")):
+        axes[0].plot(yaws, [np.mean([row[key] for row in per_yaw[yaw]]) for yaw in yaws], "o-", label=label)
+    axes[0].set_xlabel("camera yaw (deg)")
+    axes[0].set_ylabel("mm")
+    axes[0].set_title(f"MediaPipe HPS on renders, detection {len(detected)}/{len(rows)}")
+    axes[0].legend()
+    axes[0].grid(alpha=0.3)
+    if example is not None:
+        draw_overlay(axes[1], example[0], backend, example[1], "rendered frame, yaw 45°: fitted body")
+    else:
+        axes[1].axis("off")
+    figure.tight_layout()
+    figure.savefig(args.out / "hps.png", dpi=120)
+    plt.close(figure)
+    print(f"wrote {args.out / 'hps.png'}")
+
+    photos = []
+    if MESSI.is_file():
+        import cv2
+
+        photos.append(("messi5.jpg", cv2.cvtColor(cv2.imread(str(MESSI)), cv2.COLOR_BGR2RGB), "hps_messi.png"))
+    else:
+        print(f"{MESSI} is missing (apt-get install -y opencv-doc): no messi overlay")
+    from skimage import data
+
+    photos.append(("skimage astronaut", data.astronaut(), "hps_astronaut.png"))
+    for title, image, name in photos:
+        frame = run_photo(backend, image, args.out / name, title)
+        state = "no person detected" if frame is None else \
+            f"fit rms {frame.fit.rms_mm:.0f} mm, detect {frame.detect_ms:.0f} ms, fit {frame.fit_ms:.1f} ms"
+        print(f"{title}: {state}; wrote {args.out / name}")
+    backend.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

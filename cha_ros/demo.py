@@ -1,0 +1,46 @@
+"""`cha demo`: the embedded default end to end.
+
+Replays bags/demo through the launched graph (config/graph_demo.yaml), writes the rerun
+recording out/demo.rrd and the session bag out/session, then prints the per-stage latency
+table. With --serve the rerun web viewer is served on 127.0.0.1 and the graph keeps
+running after the bag until Ctrl-C.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+from cha_ros import launcher
+from cha_ros.latency import analyse_session
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cha demo", description=__doc__.split("\n")[0])
+    parser.add_argument("--bag", default=str(REPO / "bags/demo"), help="bag to replay")
+    parser.add_argument("--out", type=Path, default=REPO / "out", help="output folder")
+    parser.add_argument("--serve", action="store_true",
+                        help="serve the rerun web viewer on 127.0.0.1:9090 and keep running until Ctrl-C")
+    parser.add_argument("--timeout", type=float, default=600.0, help="stop the graph after this many seconds")
+    args = parser.parse_args(argv)
+    if not Path(args.bag).is_dir():
+        print(f"cha demo: bag {args.bag} not found (regenerate it with `cha data demo`)")
+        return 2
+    session = args.out / "session"
+    shutil.rmtree(session, ignore_errors=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    overrides = [f"recorder.output={session}", f"rerun_bridge.output={args.out / 'demo.rrd'}"]
+    if args.serve:
+        overrides += ["rerun_bridge.mode=serve", "bag_player.exit_on_end=false"]
+    launch_args = [str(REPO / "config/graph_demo.yaml"), "--bag", args.bag, "--timeout", str(args.timeout)]
+    for override in overrides:
+        launch_args += ["--set", override]
+    code = launcher.main(launch_args)
+    if code != 0:
+        return code
+    print(f"\nrerun recording: {args.out / 'demo.rrd'} (open with: .venv/bin/rerun {args.out / 'demo.rrd'})")
+    print(f"session bag: {session}\n")
+    print(analyse_session(session).table())
+    return 0

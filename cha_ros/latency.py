@@ -1,0 +1,94 @@
+"""Latency of the node graph, measured from a recorded session.
+
+The recorder (log_clock: system) writes each message's wall-clock receive time. Messages
+of one frame share header.stamp (the capture stamp). The wall time at which an image was
+published is its stamp plus a session offset: 0 for live (restamped) input, and for a bag
+replay the smallest (receive time - stamp) over all images, i.e. the replay's start offset
+with the fastest image delivery taken as instantaneous. Then for each frame
+
+    hps          = arrival(/body_params)  - published(/camera/image_raw)
+    body_driver  = arrival(/avatar_frame) - arrival(/body_params)
+    end_to_end   = arrival(/avatar_frame) - published(/camera/image_raw)
+
+Each includes the transport to the recorder of the stage's output (~1 ms for these small
+messages). Stamps are read straight from the CDR bytes (every message on the chain starts
+with a std_msgs/Header).
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cha_ros.bag import BagReader
+
+CHAIN = ("/camera/image_raw", "/body_params", "/avatar_frame")
+
+
+def header_stamp_ns(data: bytes) -> int:
+    """header.stamp of a CDR message whose first field is a std_msgs/Header."""
+    seconds, nanoseconds = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+    return seconds * 1_000_000_000 + nanoseconds
+
+
+@dataclass
+class LatencyReport:
+    """Per-stage latencies (ms) of one session and the frame counts."""
+
+    stages: dict[str, np.ndarray] = field(default_factory=dict)
+    processing: dict[str, np.ndarray] = field(default_factory=dict)
+    images: int = 0
+    frames: int = 0
+
+    @property
+    def dropped(self) -> int:
+        return self.images - self.frames
+
+    def rows(self) -> list[tuple[str, int, float, float, float]]:
+        """(name, count, mean, p95, max) for each measured stage."""
+        rows = []
+        for prefix, table in (("", self.stages), ("processing: ", self.processing)):
+            for name, values in table.items():
+                if len(values):
+                    rows.append((prefix + name, len(values), float(np.mean(values)),
+                                 float(np.percentile(values, 95)), float(np.max(values))))
+        return rows
+
+    def table(self) -> str:
+        lines = [f"{'stage':<28} {'n':>5} {'mean ms':>9} {'p95 ms':>9} {'max ms':>9}"]
+        lines += [f"{name:<28} {count:>5} {mean:>9.2f} {p95:>9.2f} {peak:>9.2f}"
+                  for name, count, mean, p95, peak in self.rows()]
+        lines.append(f"frames: {self.images} images in, {self.frames} avatar frames out, "
+                     f"{self.dropped} dropped ({100.0 * self.dropped / max(self.images, 1):.1f} %)")
+        return "\n".join(lines)
+
+
+def analyse_session(bag: str | Path, live_stamps: bool = False) -> LatencyReport:
+    """Latency report of a session recorded with log_clock: system."""
+    from rclpy.serialization import deserialize_message
+    from cha_msgs.msg import AvatarFrame
+
+    arrivals: dict[str, dict[int, int]] = {topic: {} for topic in CHAIN}
+    processing: dict[str, list[float]] = {}
+    reader = BagReader(bag)
+    for topic, _, log_time_ns, data in reader.messages(list(CHAIN)):
+        arrivals[topic].setdefault(header_stamp_ns(data), log_time_ns)
+        if topic == "/avatar_frame":
+            frame = deserialize_message(bytes(data), AvatarFrame)
+            for name, ms in zip(frame.stage_names, frame.stage_ms):
+                processing.setdefault(name, []).append(float(ms))
+    images, params, frames = (arrivals[topic] for topic in CHAIN)
+    offset_ns = 0 if live_stamps else min((arrival - stamp for stamp, arrival in images.items()), default=0)
+    published = {stamp: stamp + offset_ns for stamp in images}
+
+    def differences(later: dict[int, int], earlier: dict[int, int]) -> np.ndarray:
+        common = sorted(set(later) & set(earlier))
+        return np.array([(later[s] - earlier[s]) * 1e-6 for s in common])
+
+    report = LatencyReport(images=len(images), frames=len(set(frames) & set(images)))
+    report.stages = {"hps": differences(params, published), "body_driver": differences(frames, params),
+                     "end_to_end": differences(frames, published)}
+    report.processing = {name: np.array(values) for name, values in processing.items()}
+    return report
