@@ -12,6 +12,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("cha_ros.launcher", "start a node graph from a graph YAML (own launcher)"),
     "play": ("cha_ros.bag_player", "replay a bag at its recorded timing (publishes /clock)"),
     "record": ("cha_ros.recorder", "record topics into a rosbag2 MCAP directory"),
+    "data": ("cha_ros.data_cli", "generate data: cha data {demo,recon,seg,dynamics,preview}"),
     "motion": ("cha_core.body.motion.library", "list real motion clips retargeted to SMPL-X"),
     "bench": ("cha_ros.bench", "benchmarks: cha bench {render,latency}"),
 }

@@ -1,0 +1,122 @@
+"""Reference implicit solver: exact free fall, convergence to the stated tolerance, Newton and
+L-BFGS agreement, contact with a sphere, previous-frame correspondence, and a T-shirt from
+cha_core.garments settling on the anny body."""
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from cha_core.garments import MATERIAL_PRESETS
+from cha_core.metrics import collision_rate_gaps, frame_energy, max_penetration_depth
+from cha_core.physics import ClothParameters, ClothSolver, ClothState, ClothTopology, SolverConfig
+from cha_core.physics.scenes import grid_cloth, sphere_body
+
+FAR_BODY = sphere_body(0.05, centre=(0.0, 10.0, 0.0), subdivisions=1)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_free_fall_matches_the_discrete_trajectory_exactly():
+    vertices, faces = grid_cloth(4, 0.2, height=1.0)
+    solver = ClothSolver(ClothTopology.from_mesh(vertices, faces), MATERIAL_PRESETS["cotton"],
+                         SolverConfig(tolerance=1e-6))
+    state, dt = ClothState.at_rest(vertices), 1 / 30
+    for step in range(1, 6):
+        state, stats = solver.step(state, *FAR_BODY, dt)
+        assert stats.converged and stats.residual <= 1e-6
+        drop = 9.81 * dt ** 2 * step * (step + 1) / 2
+        assert np.allclose(state.x_current[:, 1].numpy(), 1.0 - drop, atol=1e-9)
+        assert np.allclose(state.x_current[:, [0, 2]].numpy(), vertices[:, [0, 2]], atol=1e-9)
+
+
+def drape(config: SolverConfig, frames: int = 6, cells: int = 8):
+    vertices, faces = grid_cloth(cells, 0.36, height=0.155)
+    body = sphere_body(0.15)
+    topology = ClothTopology.from_mesh(vertices, faces)
+    solver = ClothSolver(topology, MATERIAL_PRESETS["cotton"], config)
+    state, history = ClothState.at_rest(vertices), []
+    for _ in range(frames):
+        state, stats = solver.step(state, *body, 1 / 30)
+        history.append(stats)
+    return state, history, body, topology
+
+
+def test_drape_on_sphere_converges_without_penetration():
+    state, history, body, _ = drape(SolverConfig(tolerance=1e-2))
+    assert all(stats.converged and stats.residual <= 1e-2 for stats in history)
+    assert all(stats.iterations >= 1 and stats.ms > 0 and np.isfinite(stats.energy) for stats in history)
+    assert max_penetration_depth(state.x_current.numpy(), *body) == 0.0
+    assert min(stats.min_signed_distance for stats in history) > 1e-3
+    sagging = state.x_current[:, 1].numpy()
+    assert sagging.min() < 0.155 - 0.02
+
+
+def test_newton_and_lbfgs_agree_on_the_minimiser():
+    newton, newton_stats, _, _ = drape(SolverConfig(tolerance=1e-6), frames=3, cells=6)
+    lbfgs, stats, _, _ = drape(SolverConfig(method="lbfgs", tolerance=1e-2, max_iterations=1500), frames=3, cells=6)
+    assert all(s.converged for s in newton_stats + stats)
+    assert float((newton.x_current - lbfgs.x_current).abs().max()) < 5e-5
+
+
+def test_tighter_tolerance_moves_the_answer_less_than_the_looser_one():
+    loose, loose_stats, _, _ = drape(SolverConfig(tolerance=1.0), frames=2)
+    tight, tight_stats, _, _ = drape(SolverConfig(tolerance=1e-4), frames=2)
+    reference, _, _, _ = drape(SolverConfig(tolerance=1e-8, max_iterations=200), frames=2)
+    assert sum(s.iterations for s in loose_stats) <= sum(s.iterations for s in tight_stats)
+    assert (float((tight.x_current - reference.x_current).abs().max())
+            <= float((loose.x_current - reference.x_current).abs().max()) + 1e-12)
+
+
+def test_previous_frame_correspondence_keeps_faces_and_matches_nearest():
+    nearest, _, body, _ = drape(SolverConfig(), frames=4)
+    previous, stats, _, _ = drape(SolverConfig(correspondence="previous"), frames=4)
+    assert previous.contact_faces is not None and previous.contact_faces.shape == (81,)
+    assert float((nearest.x_current - previous.x_current).abs().max()) < 2e-3
+    assert max_penetration_depth(previous.x_current.numpy(), *body) == 0.0
+
+
+def test_bad_config_and_inputs_are_rejected():
+    vertices, faces = grid_cloth(2, 0.1)
+    topology = ClothTopology.from_mesh(vertices, faces)
+    with pytest.raises(ValueError, match="method"):
+        ClothSolver(topology, MATERIAL_PRESETS["cotton"], SolverConfig(method="euler"))
+    with pytest.raises(ValueError, match="B = 1"):
+        ClothSolver(topology, ClothParameters.from_materials([MATERIAL_PRESETS["cotton"]] * 2))
+    solver = ClothSolver(topology, MATERIAL_PRESETS["cotton"])
+    with pytest.raises(ValueError, match="shape"):
+        solver.step(ClothState.at_rest(vertices[:4]), *FAR_BODY, 0.1)
+
+
+ANNY_CACHE = os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
+
+
+@pytest.mark.skipif(not os.path.isdir(ANNY_CACHE), reason="anny cache (.cache/anny) not built")
+def test_tshirt_settles_on_the_anny_body():
+    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.garments import make_garment
+
+    avatar = make_body_avatar(None, "physics-test")
+    garment = make_garment("tshirt", avatar, material="cotton")
+    body_vertices, body_faces = avatar.body.vertices.astype(np.float64), avatar.body.faces
+    topology = ClothTopology.from_mesh(garment.mesh.vertices, garment.mesh.faces)
+    solver = ClothSolver(topology, MATERIAL_PRESETS["cotton"], SolverConfig(tolerance=0.5))
+    state = ClothState.at_rest(garment.mesh.vertices)
+    params = ClothParameters.from_materials(MATERIAL_PRESETS["cotton"])
+    potentials = []
+    for _ in range(2):
+        previous = state
+        state, stats = solver.step(state, body_vertices, body_faces, 1 / 30)
+        assert stats.converged
+        energy = frame_energy(state.x_current[None], previous.x_current[None], previous.x_previous[None],
+                              topology, params, 1 / 30)
+        potentials.append(float(energy))
+        assert collision_rate_gaps(state.x_current.numpy(), body_vertices, body_faces) < 0.1
+    assert potentials[-1] < potentials[0]
+    assert float(state.x_current[:, 1].mean()) < float(garment.mesh.vertices[:, 1].mean())
