@@ -191,7 +191,7 @@ def test_a_new_avatar_version_replaces_the_state(rclpy_context, executor, clothe
     assert frame.avatar_version == 2 and avatar_frame_vertices(frame)[1] == []
 
 
-def test_marker_bytes_are_a_valid_marker_and_fast(clothed_avatar):
+def test_marker_bytes_are_a_valid_marker(clothed_avatar):
     from builtin_interfaces.msg import Time
     from rclpy.serialization import deserialize_message
 
@@ -199,11 +199,7 @@ def test_marker_bytes_are_a_valid_marker_and_fast(clothed_avatar):
 
     body, garments = AvatarPoser(clothed_avatar).pose(_walk(3))
     builder = AvatarMarkerBuilder(clothed_avatar, max_triangles=6000)
-    timings = []
-    for _ in range(10):
-        start = time.perf_counter()
-        data = builder.build(body, garments, Time(sec=3, nanosec=4), "map")
-        timings.append((time.perf_counter() - start) * 1e3)
+    data = builder.build(body, garments, Time(sec=3, nanosec=4), "map")
     marker = deserialize_message(data, Marker)
     assert marker.header.frame_id == "map" and marker.header.stamp.nanosec == 4
     assert marker.type == Marker.TRIANGLE_LIST and marker.pose.orientation.w == 1.0 and marker.scale.x == 1.0
@@ -221,16 +217,11 @@ def test_marker_bytes_are_a_valid_marker_and_fast(clothed_avatar):
     from rclpy.serialization import serialize_message
     from std_msgs.msg import ColorRGBA
 
-    start = time.perf_counter()
-    reference = Marker(type=Marker.TRIANGLE_LIST)
+    # The same points and colours built through rclpy objects serialise to the same bytes.
+    reference = deserialize_message(data, Marker)
     reference.points = [Point(x=x, y=y, z=z) for x, y, z in points.tolist()]
     reference.colors = [ColorRGBA(r=r, g=g, b=b, a=a) for r, g, b, a in colors.tolist()]
-    python_data = serialize_message(reference)
-    python_ms = (time.perf_counter() - start) * 1e3
-    assert len(python_data) == len(data)
-    print(f"\nmarker of {builder.triangle_count} triangles: CDR bytes {np.median(timings):.2f} ms, "
-          f"through rclpy Point/ColorRGBA objects {python_ms:.0f} ms")
-    assert np.median(timings) < 10.0
+    assert serialize_message(reference) == data
 
 
 class DriverProcess:

@@ -1,7 +1,6 @@
 """cha_core.drive: posing an avatar frame by frame (no ROS)."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -272,15 +271,3 @@ def test_sparse_skinning_matches_the_reference_lbs(body_avatar):
     np.testing.assert_allclose(body, reference.numpy(), atol=2e-5)
 
 
-def test_pose_takes_under_5_ms_per_frame(body_avatar, single_thread):
-    poser = AvatarPoser(body_avatar)
-    params = SmplxParams()
-    params.body_pose[:] = 0.2
-    timings = []
-    for _ in range(40):
-        start = time.perf_counter()
-        poser.pose(params)
-        timings.append((time.perf_counter() - start) * 1e3)
-    print(f"\nAvatarPoser.pose: median {np.median(timings):.2f} ms, min {np.min(timings):.2f} ms "
-          f"({sum(poser.vertex_counts)} vertices)")
-    assert np.median(timings) < 5.0

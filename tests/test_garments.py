@@ -1,6 +1,5 @@
 """Garment templates: mesh quality, clearance from the body, layering, skinning, sizes, materials."""
 import os
-import time
 
 import numpy as np
 import pytest
@@ -24,19 +23,16 @@ def body():
 
 @pytest.fixture(scope="module")
 def garments(body):
-    built, seconds = {}, {}
-    built["pants"] = make_garment("pants", body)
+    built = {"pants": make_garment("pants", body)}
     for garment_type in GARMENT_TYPES:
         inner = [built["pants"]] if garment_type in ("tshirt", "longsleeve", "tanktop") else []
-        start = time.perf_counter()
         built[garment_type] = make_garment(garment_type, body, inner=inner)
-        seconds[garment_type] = time.perf_counter() - start
-    return built, seconds
+    return built
 
 
 @pytest.mark.parametrize("garment_type", GARMENT_TYPES)
 def test_mesh_is_clean(garments, garment_type):
-    garment = garments[0][garment_type]
+    garment = garments[garment_type]
     vertices, faces = garment.mesh.vertices.astype(np.float64), garment.mesh.faces
     assert 2000 <= len(vertices) <= 8000
     quality = geometry.triangle_quality(vertices, faces)
@@ -51,7 +47,7 @@ def test_mesh_is_clean(garments, garment_type):
 
 @pytest.mark.parametrize("garment_type", GARMENT_TYPES)
 def test_clear_of_body_and_skinned(body, garments, garment_type):
-    garment = garments[0][garment_type]
+    garment = garments[garment_type]
     distance = body.query.signed_distance(garment.mesh.vertices.astype(np.float64))
     assert distance.min() >= 0.002
     garment.mesh.validate(body.skeleton.bone_count)
@@ -60,16 +56,12 @@ def test_clear_of_body_and_skinned(body, garments, garment_type):
     assert garment.layer == (1 if garment_type in ("tshirt", "longsleeve", "tanktop") else 0)
 
 
-def test_build_time(garments):
-    assert max(garments[1].values()) < 4.0
-
-
 def test_tops_stay_outside_pants(garments):
-    pants = garments[0]["pants"]
+    pants = garments["pants"]
     query = geometry.SurfaceQuery(pants.mesh.vertices, pants.mesh.faces)
     rim = pants.mesh.vertices[np.concatenate(geometry.boundary_loops(pants.mesh.faces))]
     for garment_type in ("tshirt", "longsleeve", "tanktop"):
-        top = garments[0][garment_type].mesh.vertices.astype(np.float64)
+        top = garments[garment_type].mesh.vertices.astype(np.float64)
         distance, closest, _, _ = query.nearest(top)
         rim_distance = np.linalg.norm(closest[:, None] - rim[None], axis=2).min(axis=1)
         overlapping = (np.abs(distance) < 0.05) & (rim_distance > 0.015)

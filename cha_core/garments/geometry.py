@@ -157,12 +157,14 @@ def isotropic_remesh(vertices: np.ndarray, faces: np.ndarray, edge_length: float
     return result.vertex_matrix().astype(np.float64), result.face_matrix().astype(np.int64)
 
 
-def relax(vertices: np.ndarray, faces: np.ndarray, iterations: int = 3, step: float = 0.5) -> np.ndarray:
+def relax(vertices: np.ndarray, faces: np.ndarray, iterations: int = 3, step: float = 0.5,
+          guard_deg: float = 20.0) -> np.ndarray:
     """Tangential Laplacian relaxation: interior vertices move towards their neighbours' mean
     within their tangent plane, boundary vertices slide along the boundary (the chord of their
     two boundary neighbours) towards their midpoint. Evens out triangle shapes without moving
     the surface or the boundary curve much; sliding only along the chord keeps boundary 'ears'
-    (a vertex with a single face) from being flattened into slivers."""
+    (a vertex with a single face) from being flattened into slivers. No step makes a face's
+    minimum angle drop below guard_deg (degrees) where it was above."""
     vertices = vertices.astype(np.float64).copy()
     neighbours = adjacency(len(vertices), faces)
     degree = np.maximum(np.asarray(neighbours.sum(axis=1)).ravel(), 1.0)
@@ -178,7 +180,31 @@ def relax(vertices: np.ndarray, faces: np.ndarray, iterations: int = 3, step: fl
             chord /= np.maximum(np.linalg.norm(chord, axis=1, keepdims=True), _EPS)
             towards_mid = 0.5 * (previous + following) - vertices[loop]
             move[loop] = np.einsum("ij,ij->i", towards_mid, chord)[:, None] * chord
-        vertices += step * move
+        proposed = vertices + step * move
+        # a Laplacian step can squash a triangle next to an irregular vertex: keep the old
+        # position of every vertex of a face that would get thinner than guard_deg
+        before = _face_min_angles(vertices, faces)
+        for _ in range(3):
+            worse = _face_min_angles(proposed, faces) < np.minimum(before, guard_deg)
+            if not worse.any():
+                break
+            reverted = np.unique(faces[worse])
+            proposed[reverted] = vertices[reverted]
+        vertices = proposed
+    return vertices
+
+
+def smooth_boundary(vertices: np.ndarray, faces: np.ndarray, iterations: int = 4, step: float = 0.5
+                    ) -> np.ndarray:
+    """Laplacian smoothing of the boundary curves only: each boundary vertex moves towards the
+    midpoint of its two loop neighbours. Rounds off the notches a level-set cut makes where it
+    crosses a crease of the surface (a hem over the gluteal cleft); interior vertices stay."""
+    vertices = vertices.astype(np.float64).copy()
+    loops = boundary_loops(faces)
+    for _ in range(iterations):
+        for loop in loops:
+            midpoint = 0.5 * (vertices[np.roll(loop, 1)] + vertices[np.roll(loop, -1)])
+            vertices[loop] += step * (midpoint - vertices[loop])
     return vertices
 
 
@@ -197,6 +223,215 @@ def spread_peaks(values: np.ndarray, faces: np.ndarray, iterations: int) -> np.n
     for _ in range(iterations):
         result = np.maximum(floor, 0.5 * result + 0.5 * (averaging @ result))
     return result
+
+
+def flip_obtuse_edges(vertices: np.ndarray, faces: np.ndarray, max_angle_deg: float = 120.0,
+                      passes: int = 2) -> np.ndarray:
+    """Flip the interior edge opposite each angle above max_angle_deg when that raises the
+    smaller of the two triangles' minimum angles and folds neither (Delaunay-style repair of
+    the flat triangles a remesher leaves next to boundaries). Returns the new faces."""
+    faces = faces.copy()
+    for _ in range(passes):
+        tri = vertices[faces]
+        angles = []
+        for corner in range(3):
+            u = tri[:, (corner + 1) % 3] - tri[:, corner]
+            v = tri[:, (corner + 2) % 3] - tri[:, corner]
+            angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
+        angles = np.degrees(np.stack(angles, axis=1))
+        obtuse = np.flatnonzero(angles.max(axis=1) > max_angle_deg)
+        if not len(obtuse):
+            break
+        directed = {}
+        for index, face in enumerate(faces):
+            for corner in range(3):
+                directed[(int(face[corner]), int(face[(corner + 1) % 3]))] = index
+        edges = {tuple(sorted(key)) for key in directed}
+        locked = np.zeros(len(faces), bool)
+        flipped = False
+        for index in obtuse:
+            corner = int(angles[index].argmax())
+            c, a, b = (int(faces[index][(corner + k) % 3]) for k in range(3))
+            other = directed.get((b, a))
+            if other is None or locked[index] or locked[other]:
+                continue
+            d = next(int(x) for x in faces[other] if x != a and x != b)
+            if tuple(sorted((c, d))) in edges:
+                continue
+            old = np.array([[a, b, c], faces[other]])
+            new = np.array([[a, d, c], [d, b, c]])
+            before = _face_min_angles(vertices, old).min()
+            after = _face_min_angles(vertices, new).min()
+            old_normal = face_normals(vertices, old).sum(axis=0)
+            new_normals = face_normals(vertices, new)
+            if after <= before or (new_normals @ old_normal).min() <= 0.5 * np.linalg.norm(old_normal):
+                continue
+            faces[index], faces[other] = new
+            locked[[index, other]] = True
+            edges.discard(tuple(sorted((a, b))))
+            edges.add(tuple(sorted((c, d))))
+            flipped = True
+        if not flipped:
+            break
+    return faces
+
+
+def _face_min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M,) smallest corner angle of each face, degrees."""
+    tri = vertices[faces]
+    angles = []
+    for corner in range(3):
+        u = tri[:, (corner + 1) % 3] - tri[:, corner]
+        v = tri[:, (corner + 2) % 3] - tri[:, corner]
+        angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
+    return np.degrees(np.min(angles, axis=0))
+
+
+def collapse_short_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float,
+                         passes: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the two ends of edges shorter than min_length.
+
+    Level-set cuts leave arbitrarily short segments on the boundary, and the remesher leaves
+    an occasional needle triangle; both keep short edges. A boundary edge collapses to its
+    midpoint when its ends share exactly one neighbour; an interior edge when its ends share
+    exactly two (the link conditions that keep the mesh manifold), into the boundary end if
+    one end is on the boundary (the boundary curve keeps its shape), never when both are.
+    No other collapse of the same pass may touch either end's neighbourhood; up to `passes`
+    passes while edges collapse.
+    """
+    for _ in range(passes):
+        vertices = vertices.copy()
+        edges, counts = edges_with_counts(faces)
+        on_boundary = np.zeros(len(vertices), bool)
+        on_boundary[edges[counts == 1].ravel()] = True
+        length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+        neighbours = adjacency(len(vertices), faces).tolil().rows
+        touched = np.zeros(len(vertices), bool)
+        target = np.arange(len(vertices))
+        for index in np.argsort(length):
+            if length[index] >= min_length:
+                break
+            a, b = (int(x) for x in edges[index])
+            if touched[a] or touched[b]:
+                continue
+            shared = len(set(neighbours[a]) & set(neighbours[b]))
+            if counts[index] == 1:
+                if shared != 1:
+                    continue
+                merged = 0.5 * (vertices[a] + vertices[b])
+            else:
+                if shared != 2 or (on_boundary[a] and on_boundary[b]):
+                    continue
+                if on_boundary[b]:
+                    a, b = b, a
+                merged = vertices[a] if on_boundary[a] else 0.5 * (vertices[a] + vertices[b])
+            for vertex in (a, b, *neighbours[a], *neighbours[b]):
+                touched[vertex] = True
+            vertices[a] = merged
+            target[b] = a
+        if (target == np.arange(len(vertices))).all():
+            break
+        faces = target[faces]
+        keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+        vertices, faces = compact(vertices, faces[keep])
+    return vertices, faces
+
+
+def flip_obtuse_edges(vertices: np.ndarray, faces: np.ndarray, max_angle_deg: float = 120.0,
+                      passes: int = 2) -> np.ndarray:
+    """Flip the interior edge opposite each angle above max_angle_deg when that raises the
+    smaller of the two triangles' minimum angles and folds neither (Delaunay-style repair of
+    the flat triangles a remesher leaves next to boundaries). Returns the new faces."""
+    faces = faces.copy()
+    for _ in range(passes):
+        tri = vertices[faces]
+        angles = []
+        for corner in range(3):
+            u = tri[:, (corner + 1) % 3] - tri[:, corner]
+            v = tri[:, (corner + 2) % 3] - tri[:, corner]
+            angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
+        angles = np.degrees(np.stack(angles, axis=1))
+        obtuse = np.flatnonzero(angles.max(axis=1) > max_angle_deg)
+        if not len(obtuse):
+            break
+        directed = {}
+        for index, face in enumerate(faces):
+            for corner in range(3):
+                directed[(int(face[corner]), int(face[(corner + 1) % 3]))] = index
+        edges = {tuple(sorted(key)) for key in directed}
+        locked = np.zeros(len(faces), bool)
+        flipped = False
+        for index in obtuse:
+            corner = int(angles[index].argmax())
+            c, a, b = (int(faces[index][(corner + k) % 3]) for k in range(3))
+            other = directed.get((b, a))
+            if other is None or locked[index] or locked[other]:
+                continue
+            d = next(int(x) for x in faces[other] if x != a and x != b)
+            if tuple(sorted((c, d))) in edges:
+                continue
+            old = np.array([[a, b, c], faces[other]])
+            new = np.array([[a, d, c], [d, b, c]])
+            before = _face_min_angles(vertices, old).min()
+            after = _face_min_angles(vertices, new).min()
+            old_normal = face_normals(vertices, old).sum(axis=0)
+            new_normals = face_normals(vertices, new)
+            if after <= before or (new_normals @ old_normal).min() <= 0.5 * np.linalg.norm(old_normal):
+                continue
+            faces[index], faces[other] = new
+            locked[[index, other]] = True
+            edges.discard(tuple(sorted((a, b))))
+            edges.add(tuple(sorted((c, d))))
+            flipped = True
+        if not flipped:
+            break
+    return faces
+
+
+def _face_min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M,) smallest corner angle of each face, degrees."""
+    tri = vertices[faces]
+    angles = []
+    for corner in range(3):
+        u = tri[:, (corner + 1) % 3] - tri[:, corner]
+        v = tri[:, (corner + 2) % 3] - tri[:, corner]
+        angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
+    return np.degrees(np.min(angles, axis=0))
+
+
+def collapse_short_boundary_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float,
+                                  passes: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the two ends of boundary edges shorter than min_length into their midpoint.
+
+    Level-set cuts leave arbitrarily short segments on the boundary that the remesher keeps.
+    An edge is collapsed only when its ends share exactly one neighbour (the link condition
+    for a boundary edge, so the mesh stays manifold) and no other collapse of the same pass
+    touches either end's neighbourhood; up to `passes` passes while edges collapse.
+    """
+    for _ in range(passes):
+        vertices = vertices.copy()
+        edges, counts = edges_with_counts(faces)
+        boundary_edges = edges[counts == 1]
+        length = np.linalg.norm(vertices[boundary_edges[:, 0]] - vertices[boundary_edges[:, 1]], axis=1)
+        neighbours = adjacency(len(vertices), faces).tolil().rows
+        touched = np.zeros(len(vertices), bool)
+        target = np.arange(len(vertices))
+        for index in np.argsort(length):
+            if length[index] >= min_length:
+                break
+            a, b = (int(x) for x in boundary_edges[index])
+            if touched[a] or touched[b] or len(set(neighbours[a]) & set(neighbours[b])) != 1:
+                continue
+            for vertex in (a, b, *neighbours[a], *neighbours[b]):
+                touched[vertex] = True
+            vertices[a] = 0.5 * (vertices[a] + vertices[b])
+            target[b] = a
+        if (target == np.arange(len(vertices))).all():
+            break
+        faces = target[faces]
+        keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+        vertices, faces = compact(vertices, faces[keep])
+    return vertices, faces
 
 
 def _face_min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -2,11 +2,16 @@
 shorts, skirt and dress.
 
 Fitted parts (tops, pants, the dress bodice) are cut out of the body surface along smooth
-level sets (bone-group coverage, hem/sleeve/neck cuts), offset along smoothed normals by
-the ease (limited where another body part is near, e.g. between the thighs), remeshed to
-near-uniform triangles and pushed out to a minimum clearance. Skirts (and the dress skirt)
-are lofted rings hanging from the waist whose radius covers every body cross-section above
-them. Skin weights come from the nearest body surface point and are diffused over the garment.
+level sets (bone-group coverage, hem/sleeve/neck cuts; sleeveless tops and the dress add
+two shoulder straps, so they have neck, two armholes and hem as boundaries), offset along
+smoothed normals by the ease (limited where another body part is near, e.g. between the
+thighs), remeshed to near-uniform triangles and pushed out to a minimum clearance from the
+body and from inner garments. The push moves smooth patches (never single vertices), and
+the pushed surface is remeshed again with its boundary cleaned (short boundary edges
+collapsed, flat triangles flipped, thin boundary faces removed), so layering over pants
+keeps the triangles well shaped. Skirts (and the dress skirt) are lofted rings hanging from
+the waist whose radius covers every body cross-section above them. Skin weights come from
+the nearest body surface point and are diffused over the garment.
 """
 from __future__ import annotations
 
@@ -188,7 +193,7 @@ def _region_fields(body: GarmentBody, garment_type: str, size: GarmentSize) -> l
     raise ValueError(f"unknown garment type {garment_type!r}; types are {GARMENT_TYPES}")
 
 
-def _strap_field(body: GarmentBody, half_width: float = 0.025) -> np.ndarray:
+def _strap_field(body: GarmentBody, half_width: float = 0.035) -> np.ndarray:
     """Field >= 0 on two shoulder straps (sleeveless tops and the dress bodice).
 
     Each strap is a band of the given half width (metres) around the lateral line half-way
@@ -214,7 +219,8 @@ def _cut_region(body: GarmentBody, fields: list[np.ndarray]) -> tuple[np.ndarray
     narrow band (a strap) is not eaten by the large values of its neighbour's cut."""
     smoothed = np.max([geometry.smooth_field(field, body.faces, iterations=4) for field in fields], axis=0)
     vertices, faces = geometry.cut_by_level_set(body.vertices, body.faces, smoothed)
-    return geometry.largest_component(vertices, faces)
+    vertices, faces = geometry.largest_component(vertices, faces)
+    return geometry.smooth_boundary(vertices, faces), faces
 
 
 def _free_offset(body: GarmentBody, points: np.ndarray, normals: np.ndarray, wanted: np.ndarray
@@ -431,10 +437,16 @@ def _build_surface(body: GarmentBody, garment_type: str, size: GarmentSize,
     vertices, faces = geometry.isotropic_remesh(vertices, faces, edge_length)
     vertices = _enforce_clearance(body, vertices, faces, inner)
     # the pushes bend the surface where layers meet: remesh the pushed surface again (it
-    # stays on it), even the triangles out, then push the little that moved back out
+    # stays on it), even the triangles out, then push the little that moved back out.
+    # The remesher keeps short boundary edges, the odd needle and flat triangles along the
+    # boundary; they are collapsed and flipped away before and after it.
+    vertices, faces = geometry.collapse_short_edges(vertices, faces, 0.5 * edge_length)
+    faces = geometry.flip_obtuse_edges(vertices, faces)
     vertices, faces = geometry.isotropic_remesh(vertices, faces, edge_length, iterations=3)
-    vertices, faces = geometry.collapse_short_boundary_edges(vertices, faces, 0.5 * edge_length)
     vertices = geometry.relax(vertices, faces)
+    # last, so that no smoothing step can squash a repaired triangle again
+    vertices, faces = geometry.collapse_short_edges(vertices, faces, 0.5 * edge_length)
+    faces = geometry.flip_obtuse_edges(vertices, faces)
     vertices, faces = geometry.remove_boundary_slivers(vertices, faces)
     vertices = _enforce_clearance(body, vertices, faces, inner)
     return vertices, faces
