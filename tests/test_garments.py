@@ -123,7 +123,7 @@ def test_unknown_inputs_rejected(body):
 def test_preview_png(tmp_path, body, garments):
     from cha_core.garments.preview import write_garment_preview
 
-    built = garments[0]
+    built = garments
     items = [built[name] for name in ("pants", "tshirt", "skirt", "dress")]
     path = write_garment_preview(tmp_path / "garments.png", body, items, outfits=[[0, 1], [2], [3]])
     assert path.stat().st_size > 10_000
