@@ -1,11 +1,11 @@
 """avatar_store node in-process: load -> latched publish, save new versions, bad files."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
-from rclpy.executors import SingleThreadedExecutor
+
+from conftest import spin_until
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -18,23 +18,6 @@ from test_drive import make_arm_avatar
 AvatarModel = get_message("cha_msgs/AvatarModel")
 
 
-def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.05)
-    return predicate()
-
-
-@pytest.fixture
-def executor(rclpy_context):
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    yield executor
-    for node in list(executor.get_nodes()):
-        executor.remove_node(node)
-        node.destroy_node()
-    executor.shutdown()
 
 
 def _store(rclpy_context, executor, **parameters):

@@ -21,12 +21,7 @@ ENERGY_BOUND_J = 50.0
 PENETRATION_SLACK_M = 1e-4
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def cloth(cells: int = 8, size: float = 0.3, height: float = 0.16) -> tuple[np.ndarray, np.ndarray]:

@@ -17,12 +17,7 @@ from cha_core.physics.scenes import grid_cloth, sphere_body
 from cha_core.physics.strain import triangle_strain_energy
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def hinge_mesh(angle: float) -> tuple[np.ndarray, np.ndarray]:

@@ -15,12 +15,7 @@ from cha_core.physics.scenes import grid_cloth, sphere_body
 FAR_BODY = sphere_body(0.05, centre=(0.0, 10.0, 0.0), subdivisions=1)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_free_fall_matches_the_discrete_trajectory_exactly():

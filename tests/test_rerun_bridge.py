@@ -7,7 +7,8 @@ import time
 
 import numpy as np
 import pytest
-from rclpy.executors import SingleThreadedExecutor
+
+from conftest import spin_until
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
@@ -26,23 +27,6 @@ FRAMES = 12
 BASE_NS = 1_700_000_000_000_000_000
 
 
-def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.02)
-    return predicate()
-
-
-@pytest.fixture
-def executor(rclpy_context):
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    yield executor
-    for node in list(executor.get_nodes()):
-        executor.remove_node(node)
-        node.destroy_node()
-    executor.shutdown()
 
 
 def _arm_frame(avatar, index: int):

@@ -225,68 +225,6 @@ def spread_peaks(values: np.ndarray, faces: np.ndarray, iterations: int) -> np.n
     return result
 
 
-def flip_obtuse_edges(vertices: np.ndarray, faces: np.ndarray, max_angle_deg: float = 120.0,
-                      passes: int = 2) -> np.ndarray:
-    """Flip the interior edge opposite each angle above max_angle_deg when that raises the
-    smaller of the two triangles' minimum angles and folds neither (Delaunay-style repair of
-    the flat triangles a remesher leaves next to boundaries). Returns the new faces."""
-    faces = faces.copy()
-    for _ in range(passes):
-        tri = vertices[faces]
-        angles = []
-        for corner in range(3):
-            u = tri[:, (corner + 1) % 3] - tri[:, corner]
-            v = tri[:, (corner + 2) % 3] - tri[:, corner]
-            angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
-        angles = np.degrees(np.stack(angles, axis=1))
-        obtuse = np.flatnonzero(angles.max(axis=1) > max_angle_deg)
-        if not len(obtuse):
-            break
-        directed = {}
-        for index, face in enumerate(faces):
-            for corner in range(3):
-                directed[(int(face[corner]), int(face[(corner + 1) % 3]))] = index
-        edges = {tuple(sorted(key)) for key in directed}
-        locked = np.zeros(len(faces), bool)
-        flipped = False
-        for index in obtuse:
-            corner = int(angles[index].argmax())
-            c, a, b = (int(faces[index][(corner + k) % 3]) for k in range(3))
-            other = directed.get((b, a))
-            if other is None or locked[index] or locked[other]:
-                continue
-            d = next(int(x) for x in faces[other] if x != a and x != b)
-            if tuple(sorted((c, d))) in edges:
-                continue
-            old = np.array([[a, b, c], faces[other]])
-            new = np.array([[a, d, c], [d, b, c]])
-            before = _face_min_angles(vertices, old).min()
-            after = _face_min_angles(vertices, new).min()
-            old_normal = face_normals(vertices, old).sum(axis=0)
-            new_normals = face_normals(vertices, new)
-            if after <= before or (new_normals @ old_normal).min() <= 0.5 * np.linalg.norm(old_normal):
-                continue
-            faces[index], faces[other] = new
-            locked[[index, other]] = True
-            edges.discard(tuple(sorted((a, b))))
-            edges.add(tuple(sorted((c, d))))
-            flipped = True
-        if not flipped:
-            break
-    return faces
-
-
-def _face_min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M,) smallest corner angle of each face, degrees."""
-    tri = vertices[faces]
-    angles = []
-    for corner in range(3):
-        u = tri[:, (corner + 1) % 3] - tri[:, corner]
-        v = tri[:, (corner + 2) % 3] - tri[:, corner]
-        angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
-    return np.degrees(np.min(angles, axis=0))
-
-
 def collapse_short_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float,
                          passes: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Merge the two ends of edges shorter than min_length.
@@ -344,13 +282,7 @@ def flip_obtuse_edges(vertices: np.ndarray, faces: np.ndarray, max_angle_deg: fl
     the flat triangles a remesher leaves next to boundaries). Returns the new faces."""
     faces = faces.copy()
     for _ in range(passes):
-        tri = vertices[faces]
-        angles = []
-        for corner in range(3):
-            u = tri[:, (corner + 1) % 3] - tri[:, corner]
-            v = tri[:, (corner + 2) % 3] - tri[:, corner]
-            angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
-        angles = np.degrees(np.stack(angles, axis=1))
+        angles = corner_angles(vertices, faces)
         obtuse = np.flatnonzero(angles.max(axis=1) > max_angle_deg)
         if not len(obtuse):
             break
@@ -388,61 +320,20 @@ def flip_obtuse_edges(vertices: np.ndarray, faces: np.ndarray, max_angle_deg: fl
     return faces
 
 
-def _face_min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M,) smallest corner angle of each face, degrees."""
+def corner_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M, 3) corner angles of each face in degrees (atan2 of |u x v| and u.v: exact near 0 and 180)."""
     tri = vertices[faces]
     angles = []
     for corner in range(3):
         u = tri[:, (corner + 1) % 3] - tri[:, corner]
         v = tri[:, (corner + 2) % 3] - tri[:, corner]
         angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
-    return np.degrees(np.min(angles, axis=0))
-
-
-def collapse_short_boundary_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float,
-                                  passes: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Merge the two ends of boundary edges shorter than min_length into their midpoint.
-
-    Level-set cuts leave arbitrarily short segments on the boundary that the remesher keeps.
-    An edge is collapsed only when its ends share exactly one neighbour (the link condition
-    for a boundary edge, so the mesh stays manifold) and no other collapse of the same pass
-    touches either end's neighbourhood; up to `passes` passes while edges collapse.
-    """
-    for _ in range(passes):
-        vertices = vertices.copy()
-        edges, counts = edges_with_counts(faces)
-        boundary_edges = edges[counts == 1]
-        length = np.linalg.norm(vertices[boundary_edges[:, 0]] - vertices[boundary_edges[:, 1]], axis=1)
-        neighbours = adjacency(len(vertices), faces).tolil().rows
-        touched = np.zeros(len(vertices), bool)
-        target = np.arange(len(vertices))
-        for index in np.argsort(length):
-            if length[index] >= min_length:
-                break
-            a, b = (int(x) for x in boundary_edges[index])
-            if touched[a] or touched[b] or len(set(neighbours[a]) & set(neighbours[b])) != 1:
-                continue
-            for vertex in (a, b, *neighbours[a], *neighbours[b]):
-                touched[vertex] = True
-            vertices[a] = 0.5 * (vertices[a] + vertices[b])
-            target[b] = a
-        if (target == np.arange(len(vertices))).all():
-            break
-        faces = target[faces]
-        keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
-        vertices, faces = compact(vertices, faces[keep])
-    return vertices, faces
+    return np.degrees(np.stack(angles, axis=1))
 
 
 def _face_min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(M,) smallest corner angle of each face, degrees."""
-    tri = vertices[faces]
-    angles = []
-    for corner in range(3):
-        u = tri[:, (corner + 1) % 3] - tri[:, corner]
-        v = tri[:, (corner + 2) % 3] - tri[:, corner]
-        angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
-    return np.degrees(np.min(angles, axis=0))
+    return corner_angles(vertices, faces).min(axis=1)
 
 
 def collapse_short_boundary_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float
@@ -602,12 +493,7 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     """Min area, min angle (degrees) and edge-length spread of a triangle mesh."""
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    angles = []
-    for corner in range(3):
-        u = tri[:, (corner + 1) % 3] - tri[:, corner]
-        v = tri[:, (corner + 2) % 3] - tri[:, corner]
-        angles.append(np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), np.einsum("ij,ij->i", u, v)))
     edges, _ = edges_with_counts(faces)
     length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
-    return {"min_area": float(area.min()), "min_angle_deg": float(np.degrees(np.min(angles))),
+    return {"min_area": float(area.min()), "min_angle_deg": float(corner_angles(vertices, faces).min()),
             "edge_mean": float(length.mean()), "edge_cv": float(length.std() / max(length.mean(), _EPS))}
