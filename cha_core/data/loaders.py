@@ -22,6 +22,18 @@ class _IndexedSet:
         self.entries = self.index["items"]
         self._cached: tuple[int, dict[str, np.ndarray]] | None = None
 
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, item: int) -> dict:
+        """One file's arrays plus its index entry under "meta"."""
+        self._check(item)
+        return {**self._arrays(item), "meta": self.entries[item]}
+
+    def _check(self, item: int) -> None:
+        if not 0 <= item < len(self):
+            raise IndexError(f"item {item} outside a set of {len(self)}")
+
     def _arrays(self, item: int) -> dict[str, np.ndarray]:
         """Decompressed arrays of one file, keeping the last one (consecutive views share it)."""
         if self._cached is None or self._cached[0] != item:
@@ -34,14 +46,6 @@ class ReconDataset(_IndexedSet):
     cameras and all image channels (P poses x N views)."""
 
     set_name = "recon"
-
-    def __len__(self) -> int:
-        return len(self.entries)
-
-    def __getitem__(self, item: int) -> dict:
-        if not 0 <= item < len(self):
-            raise IndexError(f"item {item} outside a set of {len(self)}")
-        return {**self._arrays(item), "meta": self.entries[item]}
 
 
 class SegDataset(_IndexedSet):
@@ -60,8 +64,7 @@ class SegDataset(_IndexedSet):
         return len(self.entries) * self.poses * self.views
 
     def __getitem__(self, item: int) -> dict:
-        if not 0 <= item < len(self):
-            raise IndexError(f"item {item} outside a set of {len(self)}")
+        self._check(item)
         subject, rest = divmod(item, self.poses * self.views)
         pose, view = divmod(rest, self.views)
         arrays = self._arrays(subject)
@@ -78,14 +81,6 @@ class DynamicsDataset(_IndexedSet):
     SMPL-X motion, fps (and garment_simulated when a simulator was plugged in)."""
 
     set_name = "dynamics"
-
-    def __len__(self) -> int:
-        return len(self.entries)
-
-    def __getitem__(self, item: int) -> dict:
-        if not 0 <= item < len(self):
-            raise IndexError(f"item {item} outside a set of {len(self)}")
-        return {**self._arrays(item), "meta": self.entries[item]}
 
     def avatar(self, item: int) -> Avatar:
         """The sequence's avatar (body + the garment, canonical rest state, skin weights)."""
