@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
@@ -41,13 +40,6 @@ def anny_body():
     from cha_core.body.anny_backend import AnnyBody
 
     return AnnyBody().skeleton(), library.anny_tpose_joints()
-
-
-def anny_positions(skeleton, clip) -> np.ndarray:
-    from cha_core.body.smplx_adapter import smplx_joint_positions
-
-    return smplx_joint_positions(skeleton, torch.as_tensor(clip.global_orient), torch.as_tensor(clip.body_pose),
-                                 transl=torch.as_tensor(clip.transl)).numpy()
 
 
 def test_slerp_follows_the_great_circle_and_the_short_arc():
@@ -161,10 +153,8 @@ def limb_angles_deg(points: np.ndarray, reference: np.ndarray) -> dict[str, np.n
 @functools.lru_cache(maxsize=None)
 def anny_clip(name: str):
     """(clip retargeted to the default anny body, anny's posed joints (T, 22, 3))."""
-    from cha_core.body.anny_backend import AnnyBody
-
     clip = library.load_clip(name)
-    return clip, anny_positions(AnnyBody().skeleton(), clip)
+    return clip, library.anny_joint_positions(clip)
 
 
 WALKS = ["cmu_131_01", "cmu_131_02", "deepmimic_walk", "deepmimic_backflip"]

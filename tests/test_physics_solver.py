@@ -5,7 +5,6 @@ import os
 
 import numpy as np
 import pytest
-import torch
 
 from cha_core.garments import MATERIAL_PRESETS
 from cha_core.metrics import collision_rate_gaps, frame_energy, max_penetration_depth

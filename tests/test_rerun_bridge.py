@@ -6,7 +6,6 @@ import subprocess
 import time
 
 import numpy as np
-import pytest
 
 from conftest import spin_until
 from rclpy.node import Node

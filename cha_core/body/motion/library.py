@@ -5,6 +5,8 @@ the DeepMimic humanoid3d clips in the pybullet wheel (names deepmimic_<motion>).
 
     cha motion list      duration, frames at 30 fps and peak joint speed of every clip,
                          slowest first
+    cha motion errors    retargeting error of every clip on the default anny body: joint
+                         positions (mm, after one similarity fit per clip) and bone directions (deg)
 """
 from __future__ import annotations
 
@@ -117,11 +119,50 @@ def summarize_clips(fps: float = OUTPUT_FPS) -> list[ClipSummary]:
     return sorted(summaries, key=lambda summary: summary.peak_speed_m_s)
 
 
+def anny_joint_positions(clip: MotionClip) -> np.ndarray:
+    """(T, 22, 3) SMPL-X joints of the default anny body playing the clip."""
+    import torch
+
+    from cha_core.body.smplx_adapter import smplx_joint_positions
+
+    skeleton = _default_skeleton()
+    return smplx_joint_positions(skeleton, torch.as_tensor(clip.global_orient), torch.as_tensor(clip.body_pose),
+                                 transl=torch.as_tensor(clip.transl)).numpy()
+
+
+@functools.lru_cache(maxsize=1)
+def _default_skeleton():
+    from cha_core.body.anny_backend import AnnyBody
+
+    return AnnyBody().skeleton()
+
+
+def print_retarget_errors(fps: float) -> None:
+    """Per clip: joint error mean / max (mm) and the worst limb bone's mean direction error (deg) on anny.
+
+    The collar bones are left out of the direction error: they keep anny's clavicle direction
+    by design (see cha_core/body/motion/retarget.py), about 61° from the sources'.
+    """
+    from cha_core.body.motion.retarget import bone_angle_errors_deg, joint_errors_mm
+    from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS
+
+    limbs = [index - 1 for index, joint in enumerate(SMPLX_BODY_JOINTS) if index and "collar" not in joint]
+    print(f"{'clip':<26} {'joint mean mm':>13} {'joint max mm':>12} {'worst limb deg':>14}")
+    for name in list_clips():
+        clip = load_clip(name, fps=fps)
+        joints = anny_joint_positions(clip)
+        mean_mm, max_mm, _ = joint_errors_mm(joints, clip.source_joints)
+        worst_bone = float(bone_angle_errors_deg(joints, clip.source_joints)[limbs].max())
+        print(f"{name:<26} {mean_mm:>13.1f} {max_mm:>12.1f} {worst_bone:>14.1f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cha motion", description="real motion clips retargeted to SMPL-X")
     commands = parser.add_subparsers(dest="command", required=True)
     listing = commands.add_parser("list", help="list clips with duration, frames and peak joint speed")
     listing.add_argument("--fps", type=float, default=OUTPUT_FPS, help="output frame rate (Hz)")
+    errors = commands.add_parser("errors", help="retargeting error of every clip on the default anny body")
+    errors.add_argument("--fps", type=float, default=OUTPUT_FPS, help="output frame rate (Hz)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.command == "list":
         summaries = summarize_clips(args.fps)
@@ -132,8 +173,10 @@ def main(argv: list[str] | None = None) -> int:
         for summary in summaries:
             print(f"{summary.name:<26} {summary.duration_s:>10.2f} {summary.frames:>7d} "
                   f"{summary.peak_speed_m_s:>9.2f} {summary.load_ms:>8.1f}")
-        if not CMU_DIRECTORY.is_dir():
-            print(f"(CMU clips skipped: {CMU_DIRECTORY} is absent)", file=sys.stderr)
+    if args.command == "errors":
+        print_retarget_errors(args.fps)
+    if not CMU_DIRECTORY.is_dir():
+        print(f"(CMU clips skipped: {CMU_DIRECTORY} is absent)", file=sys.stderr)
     return 0
 
 
