@@ -11,7 +11,8 @@ os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), 
 from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS  # noqa: E402
 from cha_core.hps.fitting import (FIT_LANDMARKS, LANDMARK_INDEX, MEDIAPIPE_LANDMARKS, FitConfig,  # noqa: E402
                                   KeypointFitter, joint_attachments, keypoint_model_from_avatar,
-                                  landmark_targets, landmarks_to_smplx, mpjpe_mm, similarity_transform)
+                                  landmark_targets, landmarks_to_smplx, mpjpe_mm)
+from cha_core.metrics.alignment import similarity_transform
 from cha_core.selection.yaw import wrap_angle, yaw_from_global_orient  # noqa: E402
 
 # Optical frame of a camera in front of a body that faces it: x right (the body's left), y down, z away.

@@ -49,6 +49,7 @@ import numpy as np
 import torch
 
 from cha_core.body.smplx_layout import NUM_BODY_JOINTS, SMPLX_BODY_JOINTS, SMPLX_BODY_PARENTS
+from cha_core.metrics.alignment import similarity_transform
 
 MEDIAPIPE_LANDMARKS: tuple[str, ...] = (
     "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
@@ -84,31 +85,6 @@ _CARRIED_JOINTS = ("spine1", "spine2", "spine3", "neck", "left_collar", "right_c
 def _unit(vectors: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(vectors, axis=-1, keepdims=True)
     return vectors / np.maximum(length, 1e-9)
-
-
-def similarity_transform(source: np.ndarray, target: np.ndarray,
-                         weights: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
-    """Weighted least-squares similarity (scale, R (3, 3), t (3,)) with target ≈ scale R source + t.
-
-    source, target: (N, 3), N >= 3 non-collinear points; weights (N,) >= 0 or None.
-    """
-    source = np.asarray(source, np.float64)
-    target = np.asarray(target, np.float64)
-    w = np.ones(len(source)) if weights is None else np.asarray(weights, np.float64)
-    total = w.sum()
-    if total <= 1e-12:
-        raise ValueError("similarity_transform needs positive total weight")
-    mu_s = (w[:, None] * source).sum(0) / total
-    mu_t = (w[:, None] * target).sum(0) / total
-    s0, t0 = source - mu_s, target - mu_t
-    covariance = (w[:, None] * t0).T @ s0 / total
-    u, sigma, vt = np.linalg.svd(covariance)
-    sign = np.sign(np.linalg.det(u @ vt)) or 1.0
-    d = np.array([1.0, 1.0, sign])
-    rotation = u @ np.diag(d) @ vt
-    variance = (w * (s0 ** 2).sum(1)).sum() / total
-    scale = float((sigma * d).sum() / max(variance, 1e-12))
-    return scale, rotation, mu_t - scale * rotation @ mu_s
 
 
 @dataclass

@@ -42,6 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from cha_core.body.kinematics import Skeleton, axis_angle_to_matrix, matrix_to_axis_angle
 from cha_core.body.smplx_layout import NUM_BODY_JOINTS, SMPLX_BODY_JOINTS, SMPLX_BODY_PARENTS, SmplxParams
+from cha_core.metrics.alignment import similarity_align
 
 OUTPUT_FPS = 30.0
 
@@ -470,25 +471,6 @@ def clip_joint_positions(clip: MotionClip, rest_joints: np.ndarray | None = None
     translation = torch.as_tensor(clip.transl - rest_joints[0], dtype=torch.float64)
     posed = skeleton.forward(rotations, translation)
     return posed[..., :3, 3].numpy()
-
-
-def similarity_align(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """points (..., 3) mapped by the similarity (scale, rotation, shift) that best fits reference (..., 3).
-
-    Umeyama's closed form over all points together.
-    """
-    source = points.reshape(-1, 3)
-    target = reference.reshape(-1, 3)
-    source_mean, target_mean = source.mean(0), target.mean(0)
-    source_centred, target_centred = source - source_mean, target - target_mean
-    covariance = target_centred.T @ source_centred / len(source)
-    u, singular, vt = np.linalg.svd(covariance)
-    correction = np.eye(3)
-    correction[2, 2] = 1.0 if np.linalg.det(u @ vt) >= 0 else -1.0
-    rotation = u @ correction @ vt
-    variance = np.mean(np.sum(source_centred ** 2, axis=1))
-    scale = float(np.sum(singular * np.diag(correction)) / max(variance, 1e-12))
-    return (scale * (source_centred @ rotation.T) + target_mean).reshape(points.shape)
 
 
 def joint_errors_mm(points: np.ndarray, reference: np.ndarray) -> tuple[float, float, np.ndarray]:
