@@ -13,6 +13,7 @@ body on opencv-doc's messi5.jpg) plus hps_astronaut.png (skimage.data.astronaut(
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cha_core.body.smplx_layout import SmplxParams
-from cha_core.hps.fitting import landmarks_to_smplx, mpjpe_mm, procrustes_aligned
+from cha_core.hps.fitting import landmarks_to_smplx, mpjpe_mm
+from cha_core.metrics.alignment import similarity_align
 from cha_core.selection.yaw import wrap_angle, yaw_from_global_orient
 
 MESSI = Path("/usr/share/doc/opencv-doc/examples/data/messi5.jpg")
@@ -77,20 +79,24 @@ class BodyScene:
 
 def pck(points: np.ndarray, reference: np.ndarray, threshold_mm: float = 50.0) -> float:
     """Fraction of joints within threshold after Procrustes alignment."""
-    aligned = procrustes_aligned(points, reference)
+    aligned = similarity_align(points, reference)
     return float(np.mean(1000.0 * np.linalg.norm(aligned - reference, axis=1) < threshold_mm))
+
+
+@functools.lru_cache(maxsize=1)
+def overlay_poser():
+    """Poser of the default body (the body the fit publishes), built once for all overlays."""
+    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.drive.poser import AvatarPoser
+
+    return AvatarPoser(make_body_avatar(None, "hps-overlay"))
 
 
 def posed_mesh_pixels(backend, frame) -> tuple[np.ndarray, np.ndarray]:
     """(V, 2) pixels of the fitted default body's mesh and its faces, for overlays."""
-    from cha_core.drive.poser import AvatarPoser
     from cha_core.hps.mediapipe_backend import project
 
-    if not hasattr(backend, "_overlay_poser"):
-        from cha_core.body.body_avatar import make_body_avatar
-
-        backend._overlay_poser = AvatarPoser(make_body_avatar(None, "hps-overlay"))
-    poser = backend._overlay_poser
+    poser = overlay_poser()
     vertices, _ = poser.pose(frame.estimate.params)
     return project(np.asarray(vertices, np.float64), frame.intrinsics_used), poser.avatar.body.faces
 

@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 from cha_core.body.smplx_layout import NUM_BODY_JOINTS, SMPLX_BODY_JOINTS, SMPLX_BODY_PARENTS
-from cha_core.metrics.alignment import similarity_transform
+from cha_core.metrics.alignment import similarity_align, similarity_transform
 
 MEDIAPIPE_LANDMARKS: tuple[str, ...] = (
     "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
@@ -535,12 +535,6 @@ class KeypointFitter:
         return rows
 
 
-def procrustes_aligned(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """points (N, 3) carried by the similarity that best aligns them to reference (N, 3)."""
-    scale, rotation, translation = similarity_transform(points, reference)
-    return scale * np.asarray(points, np.float64) @ rotation.T + translation
-
-
 def mpjpe_mm(points: np.ndarray, reference: np.ndarray, procrustes: bool = False) -> float:
     """Mean per-joint position error in mm, pelvis-aligned (row 0) or after Procrustes."""
     points = np.asarray(points, np.float64)
@@ -548,7 +542,7 @@ def mpjpe_mm(points: np.ndarray, reference: np.ndarray, procrustes: bool = False
     if points.shape != reference.shape or points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points {points.shape} and reference {reference.shape} must both be (N, 3)")
     if procrustes:
-        points = procrustes_aligned(points, reference)
+        points = similarity_align(points, reference)
     else:
         points = points - points[0] + reference[0]
     return 1000.0 * float(np.linalg.norm(points - reference, axis=1).mean())
