@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "play": ("cha_ros.bag_player", "replay a bag at its recorded timing (publishes /clock)"),
     "record": ("cha_ros.recorder", "record topics into a rosbag2 MCAP directory"),
     "data": ("cha_ros.data_cli", "generate data: cha data {demo,recon,seg,dynamics,preview}"),
+    "train": ("cha_ros.train_cli", "train a network: cha train {dynamics}"),
     "motion": ("cha_core.body.motion.library", "list real motion clips retargeted to SMPL-X"),
     "bench": ("cha_ros.bench", "benchmarks: cha bench {render,latency}"),
 }

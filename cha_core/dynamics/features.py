@@ -1,0 +1,214 @@
+"""Inputs of the dynamics network for one garment and one frame (float32 torch, CPU).
+
+Everything the network sees is local or relative, so one model covers garment types, sizes and
+resolutions: per vertex its velocity, the body's proximity (signed distance and normal of the
+nearest body vertex, that vertex's velocity relative to the garment) and the normalised
+material; per edge the current and rest offsets to the neighbour (and their lengths) and the
+relative velocity; per body edge the offset to the body vertex, its length, the relative
+velocity and the body normal. Lengths are divided by the layer's length scale, velocities by a
+velocity scale, and every feature is clipped to ±`feature_clip` so teleporting bodies or huge
+velocities give finite, bounded inputs.
+
+Proximity is measured at the inertial prediction x̃ = x_t + v Δt against the body at t + 1.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from cha_core.dynamics.graph import CoarseLevel, body_proximity, coarse_level, knn_edges
+from cha_core.garments import HOOD_RANGES, Material
+from cha_core.garments.geometry import vertex_normals
+
+NODE_FEATURES = 14
+EDGE_FEATURES = 11
+BODY_EDGE_FEATURES = 10
+MATERIAL_KEYS = ("lame_mu", "lame_lambda", "bending_stiffness", "density")
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Graph and feature settings shared by training and inference.
+
+    k: garment KNN neighbours (fine and coarse graphs); coarse_ratio: coarse nodes per vertex;
+    interpolation_k: coarse nodes blended into each fine vertex; body_radius m and body_k: body
+    edges per vertex; fine/coarse_length_scale m, velocity_scale m/s: feature normalisation;
+    feature_clip: bound of every normalised feature; rebuild_every: frames between KNN rebuilds.
+    """
+
+    k: int = 8
+    coarse_ratio: float = 0.1
+    interpolation_k: int = 3
+    body_radius: float = 0.05
+    body_k: int = 3
+    fine_length_scale: float = 0.02
+    coarse_length_scale: float = 0.06
+    velocity_scale: float = 1.0
+    feature_clip: float = 10.0
+    rebuild_every: int = 1
+
+    def validate(self) -> None:
+        if self.k < 1 or self.body_k < 1 or self.interpolation_k < 1 or self.rebuild_every < 1:
+            raise ValueError(f"k, body_k, interpolation_k, rebuild_every must be >= 1: {self}")
+        if not 0.0 < self.coarse_ratio <= 1.0:
+            raise ValueError(f"coarse_ratio must lie in (0, 1]: {self.coarse_ratio}")
+        for name in ("body_radius", "fine_length_scale", "coarse_length_scale", "velocity_scale", "feature_clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0: {self}")
+
+
+def normalised_material(material: Material) -> np.ndarray:
+    """(4,) float32 in [−1, 1] over the HOOD ranges: log μ, log λ, log bending, density
+    (values outside the ranges extrapolate linearly; bending 0 is floored at 1e-12 N m)."""
+    values = []
+    for key in MATERIAL_KEYS:
+        bounds, value = HOOD_RANGES[key], float(getattr(material, key))
+        if key == "density":
+            low, high, value = bounds.low, bounds.high, value
+        else:
+            low, high, value = np.log(bounds.low), np.log(bounds.high), np.log(max(value, 1e-12))
+        values.append(2.0 * (value - low) / (high - low) - 1.0)
+    return np.asarray(values, np.float32)
+
+
+@dataclass(frozen=True)
+class GarmentGraph:
+    """Per-garment constants: rest vertices (V, 3) float32, normalised material (4,), coarse level."""
+
+    rest_vertices: np.ndarray
+    material: np.ndarray
+    coarse: CoarseLevel
+
+    @classmethod
+    def build(cls, rest_vertices: np.ndarray, material: Material, config: FeatureConfig) -> "GarmentGraph":
+        rest = np.asarray(rest_vertices, np.float32)
+        if rest.ndim != 2 or rest.shape[1] != 3 or len(rest) < 2:
+            raise ValueError(f"rest_vertices must have shape (V >= 2, 3), got {rest.shape}")
+        if not np.all(np.isfinite(rest)):
+            raise ValueError("rest_vertices must be finite")
+        return cls(rest, normalised_material(material),
+                   coarse_level(rest, config.coarse_ratio, config.interpolation_k))
+
+
+@dataclass
+class FrameInputs:
+    """Network inputs of one frame (torch float32 / int64). V fine vertices, C coarse nodes.
+
+    node (V, NODE_FEATURES); edges (2, E) and edge (E, EDGE_FEATURES) on the fine graph;
+    body_edges (2, Eb) rows (body vertex, garment vertex), body_edge (Eb, BODY_EDGE_FEATURES);
+    coarse_nodes (C,) fine indices; coarse_edges (2, Ec) over coarse rows, coarse_edge (Ec, EDGE_FEATURES);
+    coarse_body_target (Ec_b,) coarse rows of the body edges that end at coarse nodes and
+    coarse_body_edge (Ec_b, BODY_EDGE_FEATURES); interpolation_index / _weight (V, m).
+    """
+
+    node: torch.Tensor
+    edges: torch.Tensor
+    edge: torch.Tensor
+    body_target: torch.Tensor
+    body_edge: torch.Tensor
+    coarse_nodes: torch.Tensor
+    coarse_edges: torch.Tensor
+    coarse_edge: torch.Tensor
+    coarse_body_target: torch.Tensor
+    coarse_body_edge: torch.Tensor
+    interpolation_index: torch.Tensor
+    interpolation_weight: torch.Tensor
+
+
+@dataclass
+class GraphCache:
+    """KNN graphs reused between rebuilds: fine edges (2, E) and coarse edges (2, Ec) numpy."""
+
+    fine: np.ndarray
+    coarse: np.ndarray
+    age: int = 0
+
+
+class BodyFrame:
+    """A body at one frame prepared for proximity queries: vertices (N, 3), per-vertex normals, KD-tree."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.vertices = np.asarray(vertices, np.float64)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or not np.all(np.isfinite(self.vertices)):
+            raise ValueError(f"body vertices must be finite (N, 3), got {self.vertices.shape}")
+        self.normals = vertex_normals(self.vertices, np.asarray(faces, np.int64))
+        self.tree = cKDTree(self.vertices)
+
+
+def _clip(values: np.ndarray, bound: float) -> np.ndarray:
+    return np.clip(values, -bound, bound)
+
+
+def _edge_features(edges: np.ndarray, x: np.ndarray, rest: np.ndarray, velocity: np.ndarray,
+                   length_scale: float, config: FeatureConfig) -> np.ndarray:
+    source, target = edges
+    offset = (x[source] - x[target]) / length_scale
+    rest_offset = (rest[source] - rest[target]) / length_scale
+    relative_velocity = (velocity[source] - velocity[target]) / config.velocity_scale
+    return _clip(np.concatenate([offset, np.linalg.norm(offset, axis=1, keepdims=True), rest_offset,
+                                 np.linalg.norm(rest_offset, axis=1, keepdims=True), relative_velocity],
+                                1), config.feature_clip)
+
+
+def frame_inputs(garment: GarmentGraph, x_current: np.ndarray, x_previous: np.ndarray, body_next: BodyFrame,
+                 body_velocity: np.ndarray, dt: float, config: FeatureConfig,
+                 cache: GraphCache | None = None) -> tuple[FrameInputs, GraphCache]:
+    """Features of one frame.
+
+    Args:
+        garment: the garment's constants; x_current, x_previous (V, 3) m: garment at t and t − 1;
+        body_next: the body at t + 1; body_velocity (N, 3) m/s: (body_{t+1} − body_t) / Δt;
+        dt: s; cache: graphs from an earlier frame, rebuilt once `rebuild_every` frames old.
+    Returns:
+        (FrameInputs, the cache to pass next frame).
+    """
+    x = np.asarray(x_current, np.float64)
+    velocity = (x - np.asarray(x_previous, np.float64)) / dt
+    if x.shape != garment.rest_vertices.shape:
+        raise ValueError(f"garment positions must have shape {garment.rest_vertices.shape}, got {x.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(velocity))):
+        raise ValueError("garment positions must be finite")
+    coarse = garment.coarse
+    if cache is None or cache.age >= config.rebuild_every:
+        cache = GraphCache(knn_edges(x, config.k), knn_edges(x[coarse.nodes], config.k))
+    cache.age += 1
+    rest = garment.rest_vertices.astype(np.float64)
+    predicted = x + velocity * dt
+    proximity = body_proximity(predicted, body_next.tree, body_next.vertices, body_next.normals,
+                               config.body_radius, config.body_k)
+    clip, vs, ls = config.feature_clip, config.velocity_scale, config.fine_length_scale
+    body_relative_velocity = (body_velocity[proximity.nearest] - velocity) / vs
+    node = np.concatenate([_clip(velocity / vs, clip), _clip(proximity.signed_distance[:, None] / ls, clip),
+                           proximity.normal, _clip(body_relative_velocity, clip),
+                           np.broadcast_to(garment.material, (len(x), 4))], 1)
+    edges = proximity.edges
+    body_offset = (body_next.vertices[edges.body] - predicted[edges.garment]) / ls
+    body_edge = np.concatenate([_clip(body_offset, clip), np.linalg.norm(body_offset, axis=1, keepdims=True),
+                                _clip((body_velocity[edges.body] - velocity[edges.garment]) / vs, clip),
+                                body_next.normals[edges.body]], 1)
+    coarse_row = np.full(len(x), -1, np.int64)
+    coarse_row[coarse.nodes] = np.arange(len(coarse.nodes))
+    at_coarse = coarse_row[edges.garment] >= 0
+    coarse_x, coarse_rest, coarse_velocity = x[coarse.nodes], rest[coarse.nodes], velocity[coarse.nodes]
+
+    def tensor(values: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))
+
+    def index(values: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(values, dtype=np.int64))
+
+    inputs = FrameInputs(
+        node=tensor(node), edges=index(cache.fine),
+        edge=tensor(_edge_features(cache.fine, x, rest, velocity, ls, config)),
+        body_target=index(edges.garment), body_edge=tensor(body_edge.reshape(-1, BODY_EDGE_FEATURES)),
+        coarse_nodes=index(coarse.nodes), coarse_edges=index(cache.coarse),
+        coarse_edge=tensor(_edge_features(cache.coarse, coarse_x, coarse_rest, coarse_velocity,
+                                          config.coarse_length_scale, config)),
+        coarse_body_target=index(coarse_row[edges.garment[at_coarse]]),
+        coarse_body_edge=tensor(body_edge[at_coarse].reshape(-1, BODY_EDGE_FEATURES)),
+        interpolation_index=index(coarse.interpolation_index),
+        interpolation_weight=torch.from_numpy(coarse.interpolation_weight))
+    return inputs, cache

@@ -1,0 +1,363 @@
+"""Self-supervised training of the dual-layer cloth dynamics network: `cha train dynamics`.
+
+Two stages, as in the paper: stage "coarse" trains the coarse layer alone (its blended
+acceleration moves the whole garment and the physics loss is evaluated on the full mesh); stage
+"fine" freezes the coarse layer and trains the fine layer, whose inputs include the coarse
+output. The switch happens after `coarse_fraction` of the step budget or of the time budget,
+whichever comes first.
+
+Rollout training with detached history (HOOD style): every sequence keeps a running garment
+state; a step takes the next sequence (round robin), predicts x_{t+1} from (x_t, x_{t−1}) and
+the body at t + 1, minimises the physics loss of that prediction (loss.py), and then continues
+the rollout from the detached prediction. A rollout restarts from the skinned first frame with
+zero velocity and a freshly drawn HOOD-range material when the clip ends, after
+`rollout_frames` frames, or when a prediction turns non-finite.
+
+Logged loss: the physics loss minus that of the inertial guess 2x_t − x_{t−1} (zero network
+output), in J/kg; it starts at 0 and goes negative as the network learns (gradients are the
+same as for the plain loss, the difference only removes the frame-to-frame offset of gravity).
+
+    cha train dynamics [--steps N] [--minutes M] [--resume] [--out out/train] ...
+writes out/train/dynamics.pt (model, configs, data recipe, optimiser, history; resumable with
+--resume) and out/train/dynamics_loss.png.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from cha_core.dynamics.features import (BodyFrame, FeatureConfig, GarmentGraph, GraphCache, frame_inputs,
+                                        normalised_material)
+from cha_core.dynamics.loss import GarmentPhysics, physics_loss, step_problem
+from cha_core.dynamics.model import ClothDynamicsNet, LevelConfig, ModelConfig, integrate, parameter_count
+from cha_core.dynamics.sequences import (DEFAULT_CLIPS, DEFAULT_GARMENTS, TrainingSequence, build_sequences,
+                                         default_recipe, recipe_from_dicts, recipe_to_dicts)
+from cha_core.garments import sample_material
+
+STAGES = ("coarse", "fine")
+_LEVELS = {"coarse": "coarse", "fine": "both"}  # ClothDynamicsNet levels run in each stage
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training schedule. steps / minutes: budgets (whichever ends first); coarse_fraction: share
+    of either budget for stage 1; rollout_frames: frames before a rollout restarts."""
+
+    steps: int = 20000
+    minutes: float = 85.0
+    coarse_fraction: float = 0.4
+    learning_rate: float = 5e-4
+    gradient_clip: float = 1.0
+    rollout_frames: int = 40
+    checkpoint_every: int = 250
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.steps < 1 or not self.minutes > 0 or not 0.0 <= self.coarse_fraction <= 1.0:
+            raise ValueError(f"need steps >= 1, minutes > 0, coarse_fraction in [0, 1]: {self}")
+        if not self.learning_rate > 0 or self.rollout_frames < 1:
+            raise ValueError(f"need learning_rate > 0 and rollout_frames >= 1: {self}")
+
+
+@dataclass
+class _Rollout:
+    """Running state of one sequence's rollout (float32 garment positions (V, 3))."""
+
+    frame: int
+    x_current: torch.Tensor
+    x_previous: torch.Tensor
+    graph: GarmentGraph
+    physics: GarmentPhysics
+    cache: GraphCache | None = None
+    material_name: str = ""
+
+
+@dataclass
+class HistoryEntry:
+    step: int
+    stage: str
+    loss: float
+    relative_loss: float
+
+
+class Trainer:
+    """Trains a ClothDynamicsNet on TrainingSequences with the physics loss.
+
+    Args:
+        sequences: the motion to train on (sequences.build_sequences, or hand-made scenes).
+        model_config, feature_config, train_config: settings.
+        recipe: the data recipe (list of dicts) stored in checkpoints.
+    """
+
+    def __init__(self, sequences: list[TrainingSequence], model_config: ModelConfig | None = None,
+                 feature_config: FeatureConfig | None = None, train_config: TrainConfig | None = None,
+                 recipe: list[dict] | None = None):
+        if not sequences:
+            raise ValueError("need at least one training sequence")
+        self.sequences = sequences
+        self.feature_config = feature_config or FeatureConfig()
+        self.feature_config.validate()
+        self.train_config = train_config or TrainConfig()
+        self.train_config.validate()
+        self.recipe = recipe or []
+        torch.manual_seed(self.train_config.seed)
+        self.model = ClothDynamicsNet(model_config)
+        self.rng = np.random.default_rng(self.train_config.seed)
+        self.step = 0
+        self.seconds = 0.0
+        self.stage = "coarse" if self.train_config.coarse_fraction > 0 else "fine"
+        self.history: list[HistoryEntry] = []
+        self.stage_switch_step: int | None = None if self.stage == "coarse" else 0
+        self._garment_graphs: dict[int, GarmentGraph] = {}
+        self._rollouts: list[_Rollout | None] = [None] * len(sequences)
+        self.optimizer = self._make_optimizer()
+
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        coarse_stage = self.stage == "coarse"
+        for parameter in self.model.coarse.parameters():
+            parameter.requires_grad_(coarse_stage)
+        for parameter in self.model.fine.parameters():
+            parameter.requires_grad_(not coarse_stage)
+        level = self.model.coarse if coarse_stage else self.model.fine
+        return torch.optim.Adam(level.parameters(), lr=self.train_config.learning_rate)
+
+    def _start_rollout(self, index: int) -> _Rollout:
+        sequence = self.sequences[index]
+        material = sample_material(self.rng)
+        if index not in self._garment_graphs:
+            self._garment_graphs[index] = GarmentGraph.build(sequence.rest_vertices, material, self.feature_config)
+        # the coarse level depends on the rest shape only: a new material just replaces its features
+        graph = replace(self._garment_graphs[index], material=normalised_material(material))
+        start = torch.as_tensor(sequence.garment_start, dtype=torch.float32)
+        return _Rollout(0, start.clone(), start.clone(), graph, GarmentPhysics.build(sequence.topology, material),
+                        material_name=material.name)
+
+    def _scheduled_stage(self) -> str:
+        config = self.train_config
+        if self.stage == "fine":
+            return "fine"
+        if self.step >= config.coarse_fraction * config.steps or self.seconds >= config.coarse_fraction * 60 * config.minutes:
+            return "fine"
+        return "coarse"
+
+    def prediction_loss(self, index: int, rollout: _Rollout, levels: str
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, GraphCache]:
+        """(x_{t+1}, loss, loss of the inertial guess, graph cache) for one rollout state."""
+        sequence = self.sequences[index]
+        frame = rollout.frame
+        body_next = sequence.body_vertices[frame + 1]
+        body_velocity = (body_next - sequence.body_vertices[frame]) / sequence.dt
+        inputs, cache = frame_inputs(rollout.graph, rollout.x_current.numpy(), rollout.x_previous.numpy(),
+                                     BodyFrame(body_next, sequence.body_faces), body_velocity, sequence.dt,
+                                     self.feature_config, rollout.cache)
+        prediction = self.model(inputs, levels)
+        acceleration = prediction.coarse if levels == "coarse" else prediction.total
+        x_next = integrate(rollout.x_current, rollout.x_previous, acceleration, sequence.dt)
+        problem = step_problem(rollout.physics, rollout.x_current, rollout.x_previous, body_next,
+                               sequence.body_faces, sequence.dt)
+        loss = physics_loss(x_next, problem)
+        with torch.no_grad():
+            inertial = physics_loss(integrate(rollout.x_current, rollout.x_previous,
+                                              torch.zeros_like(acceleration), sequence.dt), problem)
+        return x_next, loss, inertial, cache
+
+    def train_step(self) -> HistoryEntry:
+        """One optimisation step on the next sequence's rollout; advances that rollout."""
+        stage = self._scheduled_stage()
+        if stage != self.stage:
+            self.stage, self.stage_switch_step = stage, self.step
+            self.optimizer = self._make_optimizer()
+        index = self.step % len(self.sequences)
+        rollout = self._rollouts[index]
+        if rollout is None:
+            rollout = self._rollouts[index] = self._start_rollout(index)
+        x_next, loss, inertial, cache = self.prediction_loss(index, rollout, _LEVELS[self.stage])
+        entry = HistoryEntry(self.step, self.stage, loss.item(), (loss - inertial).item())
+        self.optimizer.zero_grad(set_to_none=True)
+        if math.isfinite(entry.loss):
+            loss.backward()
+            level = self.model.coarse if self.stage == "coarse" else self.model.fine
+            torch.nn.utils.clip_grad_norm_(level.parameters(), self.train_config.gradient_clip)
+            self.optimizer.step()
+        self.step += 1
+        self.history.append(entry)
+        x_next = x_next.detach()
+        sequence = self.sequences[index]
+        finished = (rollout.frame + 2 >= len(sequence.body_vertices)
+                    or rollout.frame + 1 >= self.train_config.rollout_frames)
+        if finished or not math.isfinite(entry.loss) or not bool(torch.isfinite(x_next).all()):
+            self._rollouts[index] = None
+        else:
+            rollout.x_previous, rollout.x_current = rollout.x_current, x_next
+            rollout.frame += 1
+            rollout.cache = cache
+        return entry
+
+    def evaluation_loss(self, index: int = 0, seed: int = 1234) -> float:
+        """Relative loss (J/kg) of one step from the first frame of sequence `index` with a fixed
+        material (drawn from `seed`), for the current stage; no parameter changes."""
+        saved_rng, self.rng = self.rng, np.random.default_rng(seed)
+        try:
+            rollout = self._start_rollout(index)
+        finally:
+            self.rng = saved_rng
+        with torch.no_grad():
+            _, loss, inertial, _ = self.prediction_loss(index, rollout, _LEVELS[self.stage])
+        return float(loss - inertial)
+
+    def run(self, steps: int | None = None, minutes: float | None = None, progress: bool = True,
+            checkpoint: Path | None = None) -> None:
+        """Train until `steps` total steps or `minutes` total training time (defaults: the config)."""
+        steps = self.train_config.steps if steps is None else steps
+        minutes = self.train_config.minutes if minutes is None else minutes
+        bar = tqdm(total=steps, initial=min(self.step, steps), desc="train dynamics", unit="step",
+                   disable=not progress)
+        while self.step < steps and self.seconds < 60.0 * minutes:
+            started = time.perf_counter()
+            entry = self.train_step()
+            self.seconds += time.perf_counter() - started
+            bar.update(1)
+            bar.set_postfix(stage=entry.stage, rel=f"{entry.relative_loss:+.4f}")
+            if checkpoint is not None and self.step % self.train_config.checkpoint_every == 0:
+                self.save(checkpoint)
+        bar.close()
+        if checkpoint is not None:
+            self.save(checkpoint)
+
+    def checkpoint(self) -> dict:
+        return {"version": CHECKPOINT_VERSION, "model": self.model.state_dict(),
+                "model_config": asdict(self.model.config), "feature_config": asdict(self.feature_config),
+                "train_config": asdict(self.train_config), "recipe": self.recipe, "step": self.step,
+                "seconds": self.seconds, "stage": self.stage, "stage_switch_step": self.stage_switch_step,
+                "optimizer": self.optimizer.state_dict(), "rng": self.rng.bit_generator.state,
+                "history": [asdict(entry) for entry in self.history],
+                "parameters": parameter_count(self.model)}
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.checkpoint(), temporary)
+        temporary.replace(path)
+        return path
+
+    def restore(self, state: dict) -> None:
+        """Continue from a checkpoint dict (rollouts restart from their first frames)."""
+        self.model.load_state_dict(state["model"])
+        self.step, self.seconds = int(state["step"]), float(state["seconds"])
+        self.stage, self.stage_switch_step = state["stage"], state["stage_switch_step"]
+        self.optimizer = self._make_optimizer()
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = state["rng"]
+        self.history = [HistoryEntry(**entry) for entry in state["history"]]
+
+
+def model_config_from_dict(values: dict) -> ModelConfig:
+    return ModelConfig(LevelConfig(**values["coarse"]), LevelConfig(**values["fine"]),
+                       float(values["acceleration_scale"]))
+
+
+def plot_history(history: list[HistoryEntry], path: str | Path, switch_step: int | None = None) -> Path:
+    """Loss curve PNG: relative loss per step and its running mean, the stage switch marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    steps = np.array([entry.step for entry in history])
+    values = np.array([entry.relative_loss for entry in history])
+    figure, axis = plt.subplots(figsize=(8, 4.5))
+    axis.plot(steps, values, color="0.75", linewidth=0.6, label="per step")
+    window = max(1, min(100, len(values) // 10))
+    if len(values):
+        kernel = np.ones(window) / window
+        axis.plot(steps[window - 1:], np.convolve(values, kernel, mode="valid"), color="C0",
+                  label=f"running mean ({window})")
+    if switch_step is not None and switch_step > 0:
+        axis.axvline(switch_step, color="C3", linestyle="--", label="coarse → fine")
+    axis.axhline(0.0, color="k", linewidth=0.5)
+    axis.set_yscale("symlog", linthresh=0.1)  # collision spikes reach 1e5 J/kg, learning shows near 0
+    axis.set_xlabel("step")
+    axis.set_ylabel("physics loss − inertial guess (J/kg)")
+    axis.set_title("cloth dynamics self-supervised training")
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def _parser() -> argparse.ArgumentParser:
+    defaults, features, model = TrainConfig(), FeatureConfig(), ModelConfig()
+    parser = argparse.ArgumentParser(prog="cha train dynamics", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="out/train", help="output folder (checkpoint, loss PNG)")
+    parser.add_argument("--checkpoint", default=None, help="checkpoint path (default OUT/dynamics.pt)")
+    parser.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    parser.add_argument("--steps", type=int, default=defaults.steps, help="total optimisation steps")
+    parser.add_argument("--minutes", type=float, default=defaults.minutes, help="total training minutes")
+    parser.add_argument("--coarse-fraction", type=float, default=defaults.coarse_fraction)
+    parser.add_argument("--learning-rate", type=float, default=defaults.learning_rate)
+    parser.add_argument("--rollout-frames", type=int, default=defaults.rollout_frames)
+    parser.add_argument("--sequences", type=int, default=6, help="training sequences to build")
+    parser.add_argument("--frames", type=int, default=60, help="frames per sequence (at most)")
+    parser.add_argument("--garments", default=",".join(DEFAULT_GARMENTS), help="comma-separated garment types")
+    parser.add_argument("--clips", default=",".join(DEFAULT_CLIPS), help="comma-separated motion clips")
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--k", type=int, default=features.k, help="KNN neighbours")
+    parser.add_argument("--coarse-ratio", type=float, default=features.coarse_ratio)
+    parser.add_argument("--coarse-latent", type=int, default=model.coarse.latent)
+    parser.add_argument("--coarse-steps", type=int, default=model.coarse.steps)
+    parser.add_argument("--fine-latent", type=int, default=model.fine.latent)
+    parser.add_argument("--fine-steps", type=int, default=model.fine.steps)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--no-progress", action="store_true")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    torch.set_num_threads(max(1, args.threads))
+    out = Path(args.out)
+    checkpoint = Path(args.checkpoint) if args.checkpoint else out / "dynamics.pt"
+    state = None
+    if args.resume:
+        if not checkpoint.exists():
+            print(f"no checkpoint to resume at {checkpoint}")
+            return 2
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        recipe = recipe_from_dicts(state["recipe"])
+        model_config = model_config_from_dict(state["model_config"])
+        feature_config = FeatureConfig(**state["feature_config"])
+        train_config = replace(TrainConfig(**state["train_config"]), steps=args.steps, minutes=args.minutes)
+    else:
+        recipe = default_recipe(args.sequences, args.frames, args.seed, tuple(args.garments.split(",")),
+                                tuple(args.clips.split(",")))
+        model_config = ModelConfig(LevelConfig(args.coarse_latent, args.coarse_steps),
+                                   LevelConfig(args.fine_latent, args.fine_steps))
+        feature_config = replace(FeatureConfig(), k=args.k, coarse_ratio=args.coarse_ratio)
+        train_config = TrainConfig(steps=args.steps, minutes=args.minutes, coarse_fraction=args.coarse_fraction,
+                                   learning_rate=args.learning_rate, rollout_frames=args.rollout_frames,
+                                   seed=args.seed)
+    sequences = build_sequences(recipe, progress=not args.no_progress)
+    trainer = Trainer(sequences, model_config, feature_config, train_config, recipe_to_dicts(recipe))
+    if state is not None:
+        trainer.restore(state)
+    print(f"model: {parameter_count(trainer.model):,} parameters; {len(sequences)} sequences, "
+          f"{sum(len(s.rest_vertices) for s in sequences) / len(sequences):.0f} garment vertices on average")
+    trainer.run(progress=not args.no_progress, checkpoint=checkpoint)
+    plot = plot_history(trainer.history, out / "dynamics_loss.png", trainer.stage_switch_step)
+    recent = [entry.relative_loss for entry in trainer.history[-100:]]
+    print(f"{trainer.step} steps, stage {trainer.stage}, {trainer.seconds / 60:.1f} min; recent mean relative "
+          f"loss {np.mean(recent):+.4f} J/kg; checkpoint {checkpoint} "
+          f"({checkpoint.stat().st_size / 1e6:.1f} MB); curve {plot}")
+    return 0
