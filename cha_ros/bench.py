@@ -1,7 +1,7 @@
 """`cha bench NAME`: benchmarks print tables and write PNG plots under out/bench/."""
 from __future__ import annotations
 
-import importlib
+from cha_ros.cli import dispatch
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "render": ("cha_core.render.bench", "renderer ms per frame per channel set and resolution"),
@@ -11,10 +11,4 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in BENCHMARKS:
-        print("usage: cha bench NAME [options]\n\nbenchmarks:")
-        for name, (_, help_text) in BENCHMARKS.items():
-            print(f"  {name:<10} {help_text}")
-        return 0 if not argv or argv[0] in ("-h", "--help") else 2
-    module_name, _ = BENCHMARKS[argv[0]]
-    return int(importlib.import_module(module_name).main(argv[1:]) or 0)
+    return dispatch(BENCHMARKS, argv, "cha bench NAME [options]")

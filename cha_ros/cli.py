@@ -14,20 +14,24 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("cha_ros.recorder", "record topics into a rosbag2 MCAP directory"),
     "data": ("cha_ros.data_cli", "generate data: cha data {demo,recon,seg,dynamics,preview}"),
     "train": ("cha_ros.train_cli", "train a network: cha train {dynamics}"),
-    "motion": ("cha_core.body.motion.library", "list real motion clips retargeted to SMPL-X"),
-    "bench": ("cha_ros.bench", "benchmarks: cha bench {render,latency}"),
+    "motion": ("cha_core.body.motion.library", "motion clips: cha motion {list,errors}"),
+    "bench": ("cha_ros.bench", "benchmarks: cha bench {latency,render,hps,...}"),
 }
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        print("usage: cha <command> [options]\n\ncommands:")
-        for name, (_, help_text) in COMMANDS.items():
+def dispatch(table: dict[str, tuple[str, str]], argv: list[str], usage: str) -> int:
+    """Run table[argv[0]]'s module main(argv[1:]); print the table for no, -h or an unknown name."""
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in table:
+        print(f"usage: {usage}\n")
+        for name, (_, help_text) in table.items():
             print(f"  {name:<12} {help_text}")
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
-    module_name, _ = COMMANDS[argv[0]]
+    module_name, _ = table[argv[0]]
     return int(importlib.import_module(module_name).main(argv[1:]) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return dispatch(COMMANDS, sys.argv[1:] if argv is None else argv, "cha <command> [options]")
 
 
 if __name__ == "__main__":
