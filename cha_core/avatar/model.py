@@ -8,10 +8,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cha_core.body.kinematics import Skeleton
+
+if TYPE_CHECKING:
+    from cha_core.garments.materials import Material
 
 FILE_FORMAT_VERSION = 1
 
@@ -76,6 +80,13 @@ class GarmentData:
     lame_lambda: float = 44_400.0  # Pa
     bending_stiffness: float = 3.96e-5  # N m
     thickness: float = 4.7e-4     # m
+
+    def material(self) -> "Material":
+        """The garment's cloth material as a cha_core.garments.Material (for the physics)."""
+        from cha_core.garments.materials import Material
+
+        return Material(self.material_preset, self.density, self.lame_mu, self.lame_lambda,
+                        self.bending_stiffness, self.thickness)
 
 
 @dataclass
