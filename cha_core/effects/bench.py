@@ -1,0 +1,355 @@
+"""`cha bench effects`: time saved and error cost of every planner decision.
+
+For each effect, a scene where it is absent (the planner drops it: time saved and ε_g against
+the full simulation, which should be ~0) and a scene where it matters (the planner keeps it:
+what forcing it off would cost). "Full" is the same scene and stepper with that one effect
+forced on (the planner's run itself where the planner keeps it). Scenes: the mean anny body,
+coarse garments (make_garment remeshed to --edge m, ~200 vertices, so the default run takes
+about a minute on 2 cores), --frames frames at 30 fps of deepmimic_walk (the slow scene plays
+it 8x slower; the still scene holds its first pose). Every scene starts from its garments
+settled on its first pose (6 implicit steps of 0.25 s, at most 30 iterations each) moving
+with the skinned velocity; ClothSolver at tolerance 0.1 m/s², float64. Prints a table and
+writes out/bench/effects.png.
+
+Error columns: ε_g mm = mean over frames of the Chamfer distance (cha_core.metrics) to the
+full simulation, over all garments; in-view ε_g counts only garments the viewer sees;
+layer % = outer-garment vertices closer to the body than the inner garment under them (last frame).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cha_core.avatar.model import Avatar, GarmentData, MeshData
+from cha_core.effects.analysis import analyze_garments
+from cha_core.effects.cheap import project_out_of_body
+from cha_core.effects.config import EffectsConfig
+from cha_core.effects.stepper import FrameResult, PlannedStepper
+from cha_core.garments.geometry import SurfaceQuery, compact, isotropic_remesh, vertex_normals
+
+DT = 1.0 / 30.0
+CLIP = "deepmimic_walk"
+SLOW_FACTOR = 8
+
+
+@dataclass
+class Scene:
+    """One benchmark scene: garments, body frames, skinned garments per frame and a camera."""
+
+    name: str
+    garments: list[GarmentData]
+    body_frames: list[np.ndarray]
+    skinned_frames: list[dict[str, np.ndarray]]
+    body_faces: np.ndarray
+    motion: str
+    camera: object = None
+    start: dict[str, np.ndarray] | None = None
+
+
+@dataclass
+class Run:
+    frames: list[FrameResult]
+    full_iterations: int
+
+    @property
+    def ms(self) -> float:
+        return float(sum(sum(frame.ms.values()) for frame in self.frames))
+
+    def modes(self) -> str:
+        seen = []
+        for frame in self.frames:
+            for plan in frame.plan.garments.values():
+                label = f"{plan.name}:{plan.mode}" + ("+sep" if plan.separation_from else "")
+                if plan.mode == "simulate" and plan.max_iterations < self.full_iterations:
+                    label += "(fewer it)"
+                if label not in seen:
+                    seen.append(label)
+        return " ".join(seen)
+
+
+def coarse_garment(garment: GarmentData, body, edge_m: float, keep_below_m: float | None = None) -> GarmentData:
+    """The garment remeshed to edge_m (optionally cut to faces below height keep_below_m),
+    kept 4 mm outside the canonical body, skin weights transferred again."""
+    vertices, faces = isotropic_remesh(garment.mesh.vertices, garment.mesh.faces, edge_m)
+    if keep_below_m is not None:
+        vertices, faces = compact(vertices, faces[vertices[faces].mean(axis=1)[:, 1] < keep_below_m])
+    vertices, _ = project_out_of_body(vertices, body.vertices, body.faces, 4e-3, body.query)
+    return with_vertices(garment, body, vertices, faces)
+
+
+def with_vertices(garment: GarmentData, body, vertices: np.ndarray, faces: np.ndarray) -> GarmentData:
+    """The garment with new rest vertices (V, 3) and faces, skin weights transferred from the body."""
+    from cha_core.garments import transfer_skin_weights
+
+    bones, weights = transfer_skin_weights(body, vertices, faces)
+    mesh = MeshData(vertices=vertices.astype(np.float32), faces=faces,
+                    normals=vertex_normals(vertices, faces).astype(np.float32), skin_bones=bones,
+                    skin_weights=weights)
+    return GarmentData(**{**garment.__dict__, "mesh": mesh})
+
+
+def build_scenes(frames: int, edge_m: float) -> tuple[dict[str, Scene], object]:
+    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.body.motion.library import load_clip
+    from cha_core.drive.poser import AvatarPoser
+    from cha_core.garments import GarmentBody, GarmentSize, make_garment
+    from cha_core.render import orbit_camera
+
+    avatar = make_body_avatar(None, "effects-bench")
+    body = GarmentBody.from_avatar(avatar)
+    leggings = make_garment("pants", body, GarmentSize(ease_m=0.005), name="leggings")
+    tshirt = make_garment("tshirt", body, GarmentSize(ease_m=0.03), inner=[leggings])
+    cropped = make_garment("tanktop", body, GarmentSize(ease_m=0.03, length=0.3), name="crop_top")
+    tight_top = make_garment("tshirt", body, GarmentSize(ease_m=0.005), name="tight_top")
+    coarse = {"leggings": coarse_garment(leggings, body, edge_m), "tshirt": coarse_garment(tshirt, body, edge_m),
+              "crop_top": coarse_garment(cropped, body, edge_m), "tight_top": coarse_garment(tight_top, body, edge_m),
+              "low_leggings": coarse_garment(GarmentData(**{**leggings.__dict__, "name": "low_leggings"}),
+                                             body, edge_m, keep_below_m=-0.03)}
+    garments = coarse
+    posed = Avatar(avatar.avatar_id, avatar.skeleton, avatar.body, list(garments.values()),
+                   canonical_pose=avatar.canonical_pose)
+    poser = AvatarPoser(posed)
+    names = list(garments)
+
+    def pose_all(params_list):
+        bodies, skinned = [], []
+        for params in params_list:
+            body_vertices, parts = poser.pose(params)
+            bodies.append(body_vertices.astype(np.float64))
+            skinned.append({name: part.astype(np.float64) for name, part in zip(names, parts)})
+        return bodies, skinned
+
+    walk = load_clip(CLIP)
+    slow = load_clip(CLIP, fps=walk.fps * SLOW_FACTOR)
+    moving = pose_all([walk.params(i) for i in range(frames + 2)])
+    slowed = pose_all([slow.params(i) for i in range(frames + 2)])
+    still = pose_all([walk.params(0)] * (frames + 2))
+    torso = orbit_camera(moving[0][0].mean(axis=0) + np.array([0.0, 0.25, 0.0]), yaw=0.0, distance=1.2)
+    legs = orbit_camera(moving[0][0].mean(axis=0) + np.array([0.0, -0.75, 0.0]), yaw=0.0, distance=1.0)
+
+    def scene(name, chosen, motion, camera=None):
+        bodies, skinned = {"walk": moving, "slow": slowed, "still": still}[motion]
+        return Scene(name, [garments[g] for g in chosen], bodies, [{g: s[g] for g in chosen} for s in skinned],
+                     body.faces, motion, camera)
+
+    scenes = {
+        "two_layers_apart": scene("two_layers_apart", ["crop_top", "low_leggings"], "walk"),
+        "top_over_leggings": scene("top_over_leggings", ["tshirt", "leggings"], "walk"),
+        "tight_top": scene("tight_top", ["tight_top"], "walk"),
+        "loose_tshirt": scene("loose_tshirt", ["tshirt"], "walk", torso),
+        "tshirt_legs_view": scene("tshirt_legs_view", ["tshirt"], "walk", legs),
+        "still_body": scene("still_body", ["tshirt"], "still"),
+        "slow_walk": scene("slow_walk", ["tshirt"], "slow"),
+    }
+    return scenes, body
+
+
+def settle(scene: Scene, solver_config, steps: int = 6, dt: float = 0.25) -> dict[str, np.ndarray]:
+    """Garments of a scene brought towards rest on its first simulated body pose by large implicit
+    steps (inner layers first, each against the body and the settled layers under it), each
+    step capped at 30 Newton iterations and one contact round to bound the cost."""
+    from dataclasses import replace
+
+    from cha_core.physics import ClothSolver, ClothState, ClothTopology
+    from cha_core.physics.scenes import merge_meshes
+
+    settled: dict[str, np.ndarray] = {}
+    body = (scene.body_frames[1], scene.body_faces)
+    faces = {garment.name: garment.mesh.faces for garment in scene.garments}
+    for garment in sorted(scene.garments, key=lambda g: g.layer):
+        collider = merge_meshes(body, *[(x, faces[name]) for name, x in settled.items()])
+        solver = ClothSolver(ClothTopology.from_mesh(garment.mesh.vertices, garment.mesh.faces),
+                             garment.material(),
+                             replace(solver_config, tolerance=0.5, max_iterations=30, contact_rounds=1))
+        state = ClothState.at_rest(scene.skinned_frames[1][garment.name])
+        for _ in range(steps):
+            state, _ = solver.step(state, *collider, dt)
+        settled[garment.name] = state.x_current.double().numpy()
+    return settled
+
+
+def run_scene(scene: Scene, config: EffectsConfig, solver_config, canonical,
+              compare: dict[str, EffectsConfig] | None = None) -> tuple[Run, dict[str, int]]:
+    """Run a scene under config (from its second frame, with the skinned velocity of the first);
+    for each config in `compare`, count the frames whose plan under it equals the run's plan."""
+    analysis = analyze_garments(canonical.vertices, canonical.faces, scene.garments, config)
+    stepper = PlannedStepper(scene.garments, scene.body_faces, analysis, config, solver_config, DT)
+    skinned = scene.skinned_frames
+    start = skinned[1] if scene.start is None else scene.start
+    # the settled garments start with the skinned velocity of the first frame
+    previous = {name: start[name] - (skinned[1][name] - skinned[0][name]) for name in start}
+    stepper.reset(scene.body_frames[1], start, skinned[1], previous, scene.body_frames[0])
+    frames, agreeing = [], dict.fromkeys(compare or {}, 0)
+    for body_next, skinned_next in zip(scene.body_frames[2:], skinned[2:]):
+        own = stepper.plan(body_next, skinned_next, scene.camera).signature()
+        for key, other in (compare or {}).items():
+            agreeing[key] += stepper.plan(body_next, skinned_next, scene.camera, other).signature() == own
+        frames.append(stepper.step(body_next, skinned_next, scene.camera))
+    return Run(frames, solver_config.max_iterations), agreeing
+
+
+def geometric_error_mm(run: Run, reference: Run, camera=None, margin_px: float = 32.0) -> float:
+    """Mean ε_g (mm) of run against reference over frames and garments; with a camera only the
+    garments the viewer sees in the reference (0 when it sees none)."""
+    from cha_core.effects.analysis import view_fraction
+    from cha_core.metrics import chamfer_distance
+
+    errors = []
+    for frame, truth in zip(run.frames, reference.frames):
+        for name, reference_positions in truth.positions.items():
+            if camera is not None and view_fraction(camera, reference_positions, margin_px) == 0.0:
+                continue
+            errors.append(chamfer_distance(frame.positions[name], reference_positions))
+    return 1e3 * float(np.mean(errors)) if errors else 0.0
+
+
+def layer_violation_percent(run: Run, scene: Scene, analysis) -> float:
+    """Outer-garment vertices closer to the body than the inner-garment point nearest to them,
+    at the last frame, % of the outer vertices within 3 cm of the inner garment (worst pair)."""
+    last = run.frames[-1].positions
+    faces = {garment.name: garment.mesh.faces for garment in scene.garments}
+    body = SurfaceQuery(scene.body_frames[-1], scene.body_faces)
+    worst = 0.0
+    for overlap in analysis.overlaps:
+        distance, point, _, _ = SurfaceQuery(last[overlap.inner], faces[overlap.inner]).nearest(last[overlap.outer])
+        near = np.abs(distance) < 0.03
+        if near.any():
+            inside = body.signed_distance(last[overlap.outer][near]) < body.signed_distance(point[near])
+            worst = max(worst, 100.0 * float(inside.mean()))
+    return worst
+
+
+def body_collision_percent(run: Run, scene: Scene) -> float:
+    """ε_c (GAPS) of the last frame, worst garment, %."""
+    from cha_core.metrics import collision_rate_gaps
+
+    return max(collision_rate_gaps(x, scene.body_frames[-1], scene.body_faces)
+               for x in run.frames[-1].positions.values())
+
+
+CASES = (
+    ("separation", "two_layers_apart", "absent"), ("separation", "top_over_leggings", "matters"),
+    ("cloth_dynamics", "tight_top", "absent"), ("cloth_dynamics", "loose_tshirt", "matters"),
+    ("inertia", "still_body", "absent"), ("inertia", "loose_tshirt", "matters"),
+    ("offscreen_simulation", "tshirt_legs_view", "absent"), ("offscreen_simulation", "loose_tshirt", "matters"),
+    ("full_iterations", "slow_walk", "absent"), ("full_iterations", "loose_tshirt", "matters"),
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="cha bench effects", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=8, help="simulated frames per scene (default 8)")
+    parser.add_argument("--edge", type=float, default=0.06, help="garment edge length, m (default 0.06)")
+    parser.add_argument("--config", type=Path, default=Path(__file__).resolve().parents[2] / "config" / "effects.yaml")
+    parser.add_argument("--out", type=Path, default=Path("out/bench/effects.png"))
+    args = parser.parse_args(argv)
+    if args.frames < 2:
+        parser.error("--frames must be >= 2")
+    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    import torch
+    from tqdm import tqdm
+
+    from cha_core.physics import SolverConfig
+
+    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    auto = EffectsConfig.from_yaml(args.config)
+    if any(value is not None for value in auto.force.values()):
+        parser.error(f"{args.config} forces effects; the benchmark needs the planner's own decisions")
+    solver_config = SolverConfig(tolerance=0.1, max_iterations=60)
+    started = time.perf_counter()
+    scenes, canonical = build_scenes(args.frames, args.edge)
+    settled = {}
+    for scene in tqdm(scenes.values(), desc="settling garments on each scene's first pose"):
+        key = (scene.motion, tuple(g.name for g in scene.garments))
+        if key not in settled:
+            settled[key] = settle(scene, solver_config)
+        scene.start = settled[key]
+    print(f"scenes built in {time.perf_counter() - started:.1f} s; garment vertices: "
+          + ", ".join(f"{g.name} {len(g.mesh.vertices)}" for g in scenes["top_over_leggings"].garments
+                      + scenes["two_layers_apart"].garments))
+    rows, auto_runs = [], {}
+    kept_configs = {effect: auto.with_force(**{effect: True}) for effect in dict.fromkeys(e for e, _, _ in CASES)}
+    for effect, scene_name, case in tqdm(CASES, desc="effects cases"):
+        scene = scenes[scene_name]
+        if scene_name not in auto_runs:
+            auto_runs[scene_name] = run_scene(scene, auto, solver_config, canonical, kept_configs)
+        planned, agreeing = auto_runs[scene_name]
+        keeps = agreeing[effect] == args.frames
+        # the run with the effect forced on is the planned run itself wherever the planner keeps it
+        reference = planned if keeps else run_scene(scene, kept_configs[effect], solver_config, canonical)[0]
+        other = planned if case == "absent" else run_scene(scene, auto.with_force(**{effect: False}),
+                                                           solver_config, canonical)[0]
+        analysis = analyze_garments(canonical.vertices, canonical.faces, scene.garments, auto)
+        rows.append({
+            "effect": effect, "scene": scene_name, "case": case,
+            "planner": "keeps" if keeps else ("drops" if agreeing[effect] == 0 else
+                                              f"keeps {agreeing[effect]}/{args.frames}"),
+            "compared": "planned" if case == "absent" else "forced off", "modes": other.modes(),
+            "ref_ms": reference.ms / args.frames, "ms": other.ms / args.frames,
+            "eps_g": geometric_error_mm(other, reference),
+            "view_eps_g": geometric_error_mm(other, reference, scene.camera) if scene.camera is not None else None,
+            "layer": layer_violation_percent(other, scene, analysis) if analysis.overlaps else None,
+            "ref_layer": layer_violation_percent(reference, scene, analysis) if analysis.overlaps else None,
+            "body": body_collision_percent(other, scene)})
+    print_table(rows, args)
+    plot(rows, args.out)
+    print(f"wrote {args.out}; total {time.perf_counter() - started:.0f} s")
+    return 0
+
+
+def _cell(value, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def print_table(rows: list[dict], args) -> None:
+    print(f"\nfull = the same scene with the effect forced on; {args.frames} frames at 30 fps, "
+          f"garment edge {args.edge} m, ms per frame (garment updates only)")
+    header = (f"{'effect':<21} {'scene':<18} {'case':<8} {'planner':<8} {'vs full':<10} {'full ms':>8} "
+              f"{'ms':>8} {'saved':>6} {'ε_g mm':>7} {'view ε_g':>8} {'layer %':>8} {'ε_c %':>6}  modes")
+    print(header)
+    print("-" * len(header))
+    for row in rows:
+        saved = 100.0 * (1.0 - row["ms"] / row["ref_ms"]) if row["ref_ms"] > 0 else 0.0
+        layer = "-" if row["layer"] is None else f"{row['layer']:.1f}/{row['ref_layer']:.1f}"
+        print(f"{row['effect']:<21} {row['scene']:<18} {row['case']:<8} {row['planner']:<8} {row['compared']:<10} "
+              f"{row['ref_ms']:>8.0f} {row['ms']:>8.0f} {saved:>5.0f}% {row['eps_g']:>7.2f} "
+              f"{_cell(row['view_eps_g']):>8} {layer:>8} {row['body']:>6.2f}  {row['modes']}")
+    print("layer %: compared / full; ε_c: GAPS collision rate of the compared run, last frame")
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    labels = [f"{row['effect']}\n{row['scene']} ({row['case']})" for row in rows]
+    positions = np.arange(len(rows))
+    figure, (time_axis, error_axis) = plt.subplots(1, 2, figsize=(14, 0.55 * len(rows) + 2), sharey=True)
+    time_axis.barh(positions - 0.2, [row["ref_ms"] for row in rows], 0.4, label="effect on (full)")
+    time_axis.barh(positions + 0.2, [row["ms"] for row in rows], 0.4, label="planned (absent) / forced off (matters)")
+    time_axis.set_xlabel("ms per frame (garment updates)")
+    time_axis.set_yticks(positions, labels, fontsize=7)
+    time_axis.invert_yaxis()
+    time_axis.legend(fontsize=7)
+    colours = ["tab:green" if row["case"] == "absent" else "tab:red" for row in rows]
+    # with a viewer camera the error that counts is the one the viewer sees
+    error_axis.barh(positions, [row["eps_g"] if row["view_eps_g"] is None else row["view_eps_g"] for row in rows],
+                    color=colours)
+    error_axis.set_xlabel("ε_g vs full, mm (in view where a camera is set; green: planner drops it, "
+                          "red: cost of forcing it off)", fontsize=8)
+    figure.suptitle("Scene effects planner: time saved and error cost")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

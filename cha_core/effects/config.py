@@ -1,0 +1,108 @@
+"""Settings of the scene effects planner (thresholds with units, forced overrides), from YAML.
+
+Each effect the planner can drop has a key in `force`:
+
+    separation            garment-garment separation (an outer layer kept outside an inner one)
+    cloth_dynamics        cloth simulation of a garment (off: skinning + collision projection)
+    inertia               the dynamic step (off: static update that carries the garment with the body)
+    offscreen_simulation  simulating garments outside the viewer's camera (off: skip them)
+    full_iterations       the full solver budget (off: fewer iterations and a looser tolerance)
+
+force[effect] = True keeps the effect everywhere, False drops it everywhere, None (the
+default) lets the planner decide from the avatar, the motion and the viewer.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import yaml
+
+EFFECTS = ("separation", "cloth_dynamics", "inertia", "offscreen_simulation", "full_iterations")
+
+
+@dataclass(frozen=True)
+class EffectsConfig:
+    """Planner thresholds (SI units) and overrides.
+
+    tight_fit_m: a garment whose largest canonical-pose distance to the body is below this
+        is skinned and projected instead of simulated (m).
+    overlap_distance_m: an outer-garment vertex overlaps an inner garment when the inner
+        surface lies between it and the body and is closer than this (m).
+    still_speed_mps: body (and garment) vertex speed below which the body counts as still (m/s).
+    slow_speed_mps: body vertex speed below which the motion counts as slow (m/s).
+    iteration_scale: slow motion runs max_iterations × this (at least 1).
+    tolerance_scale: slow motion runs the solver tolerance × this.
+    view_margin_px: a garment counts as in view when a vertex projects inside the image
+        grown by this margin (pixels).
+    projection_margin_m: cheap paths push garment vertices at least this far outside the body (m).
+    force: {effect: True | False | None} overrides, keys in EFFECTS.
+    """
+
+    tight_fit_m: float = 0.02
+    overlap_distance_m: float = 0.03
+    still_speed_mps: float = 0.05
+    slow_speed_mps: float = 0.5
+    iteration_scale: float = 0.25
+    tolerance_scale: float = 4.0
+    view_margin_px: float = 32.0
+    projection_margin_m: float = 2e-3
+    force: dict[str, bool | None] = field(default_factory=lambda: {effect: None for effect in EFFECTS})
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        for name in ("tight_fit_m", "overlap_distance_m", "still_speed_mps", "slow_speed_mps",
+                     "view_margin_px", "projection_margin_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.slow_speed_mps < self.still_speed_mps:
+            raise ValueError("slow_speed_mps must be >= still_speed_mps")
+        if not 0 < self.iteration_scale <= 1:
+            raise ValueError(f"iteration_scale must lie in (0, 1], got {self.iteration_scale}")
+        if not self.tolerance_scale >= 1:
+            raise ValueError(f"tolerance_scale must be >= 1, got {self.tolerance_scale}")
+        unknown = set(self.force) - set(EFFECTS)
+        if unknown:
+            raise ValueError(f"unknown effects in force: {sorted(unknown)}; effects are {EFFECTS}")
+        for effect, value in self.force.items():
+            if value not in (True, False, None):
+                raise ValueError(f"force[{effect!r}] must be true, false or null, got {value!r}")
+
+    def forced(self, effect: str) -> bool | None:
+        """The override of one effect (None: the planner decides)."""
+        if effect not in EFFECTS:
+            raise ValueError(f"unknown effect {effect!r}; effects are {EFFECTS}")
+        return self.force.get(effect)
+
+    def with_force(self, **overrides: bool | None) -> "EffectsConfig":
+        """A copy with some overrides changed, e.g. with_force(separation=False)."""
+        force = dict(self.force)
+        force.update(overrides)
+        values = asdict(self)
+        values["force"] = force
+        return EffectsConfig(**values)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "EffectsConfig":
+        """From a mapping of field names (unknown keys raise ValueError). Overrides come as a
+        `force` mapping or as flat `force.<effect>` keys (ROS parameters); the string "auto"
+        means None (ROS parameters cannot be null); effects not given stay None."""
+        values = dict(values)
+        force = {effect: None for effect in EFFECTS}
+        force.update(values.pop("force", None) or {})
+        for key in [key for key in values if key.startswith("force.")]:
+            force[key[len("force."):]] = values.pop(key)
+        force = {effect: None if value == "auto" else value for effect, value in force.items()}
+        known = {f.name for f in fields(cls)} - {"force"}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown effects settings {sorted(unknown)}; settings are {sorted(known)}")
+        return cls(**{key: float(value) for key, value in values.items()}, force=force)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "EffectsConfig":
+        """From a YAML file: either the settings at the top level or under `effects:`."""
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        return cls.from_dict(data.get("effects", data))

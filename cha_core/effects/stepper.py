@@ -1,0 +1,165 @@
+"""Runs a FramePlan: ClothSolver for simulated garments, the cheap paths for the others.
+
+Cheap paths carry the garment's current state by its skinning delta, x_{t+1} = x_t + S_{t+1} − S_t
+(S = the garment skinned by AvatarPoser), so a drape (gravity sag, the simulated shape when a
+garment switches from simulation) is kept instead of snapping back to the rest offset surface;
+from a skinned start this is plain skinning. 'skin_and_project' and 'static_update' then push
+vertices out of the body (project_out_of_body); 'static_update' also zeroes the velocity (no
+inertia); 'skip' does no projection.
+
+Separation: the solver simulates one garment against one collider, so an outer garment with
+separation pairs is solved against the body merged with its inner garments' positions at
+t + dt (simulated first, inner layers before outer ones): the collision hinge (Eq. 12) on the
+inner surface plays the role of the layer term (Eq. 20, same cubic hinge and margin) with
+one-way coupling. Without separation the outer garment collides with the body only.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from cha_core.avatar.model import GarmentData
+from cha_core.effects.analysis import AvatarAnalysis, body_motion, max_vertex_speed
+from cha_core.effects.cheap import project_out_of_body
+from cha_core.effects.config import EffectsConfig
+from cha_core.effects.planner import FramePlan, plan_frame
+from cha_core.garments.geometry import SurfaceQuery
+from cha_core.physics.scenes import merge_meshes
+from cha_core.physics.solver import ClothSolver, ClothState, SolverConfig, StepStats
+from cha_core.physics.topology import ClothTopology
+from cha_core.render.camera import Camera
+
+
+@dataclass
+class FrameResult:
+    """One planned frame: garment positions (V, 3) float64 by name, the plan, per-garment
+    wall time (ms) and solver stats of the simulated garments."""
+
+    positions: dict[str, np.ndarray]
+    plan: FramePlan
+    ms: dict[str, float]
+    stats: dict[str, StepStats] = field(default_factory=dict)
+
+
+class PlannedStepper:
+    """Advances all garments of an avatar one frame at a time under the planner.
+
+    Args:
+        garments: the avatar's garments (rest meshes and materials).
+        body_faces: (M, 3) body faces (outward winding).
+        analysis: analyze_avatar() of the same avatar.
+        config: planner settings.
+        solver_config: the full solver settings (its max_iterations/tolerance are the full budget).
+        dt: frame time, s.
+    """
+
+    def __init__(self, garments: list[GarmentData], body_faces: np.ndarray, analysis: AvatarAnalysis,
+                 config: EffectsConfig, solver_config: SolverConfig, dt: float) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        self.garments = {garment.name: garment for garment in garments}
+        if set(self.garments) != set(analysis.order):
+            raise ValueError(f"garments {sorted(self.garments)} differ from the analysis {analysis.order}")
+        self.body_faces = np.asarray(body_faces, np.int64)
+        self.analysis, self.config, self.solver_config, self.dt = analysis, config, solver_config, dt
+        self.solvers = {name: ClothSolver(ClothTopology.from_mesh(g.mesh.vertices, g.mesh.faces),
+                                          g.material(), solver_config)
+                        for name, g in self.garments.items()}
+        self.states: dict[str, ClothState] = {}
+        self._colliders: dict[str, tuple[str, ...]] = {}
+        self._body_frames: list[np.ndarray] = []
+        self._skinned: dict[str, np.ndarray] = {}
+
+    def reset(self, body_vertices: np.ndarray, garment_positions: dict[str, np.ndarray],
+              skinned: dict[str, np.ndarray] | None = None, previous: dict[str, np.ndarray] | None = None,
+              previous_body: np.ndarray | None = None) -> None:
+        """Start from the first frame: body (N, 3) and every garment's positions (V, 3).
+
+        skinned: the garments skinned to that body (default: garment_positions), from which
+        static updates take the skinning delta; previous, previous_body: garment and body
+        positions one frame earlier, giving the initial velocity (default: at rest).
+        """
+        self._body_frames = [np.asarray(body_vertices, np.float64)]
+        if previous_body is not None:
+            self._body_frames.insert(0, np.asarray(previous_body, np.float64))
+        skinned = garment_positions if skinned is None else skinned
+        self._skinned = {name: np.asarray(skinned[name], np.float64) for name in self.garments}
+        dtype = self.solver_config.dtype
+        self.states = {}
+        for name in self.garments:
+            current = torch.as_tensor(np.asarray(garment_positions[name], np.float64), dtype=dtype)
+            before = current if previous is None else torch.as_tensor(np.asarray(previous[name], np.float64),
+                                                                      dtype=dtype)
+            if before.shape != current.shape:
+                raise ValueError(f"previous positions of {name!r} must have shape {tuple(current.shape)}")
+            self.states[name] = ClothState(current.clone(), before.clone())
+        self._colliders = {}
+
+    def plan(self, body_next: np.ndarray, skinned_next: dict[str, np.ndarray], camera: Camera | None = None,
+             config: EffectsConfig | None = None) -> FramePlan:
+        """The plan for the step to body_next (without running it), under `config` (default:
+        the stepper's own)."""
+        motion = body_motion(self._body_frames[-2:] + [np.asarray(body_next, np.float64)], self.dt)
+        speeds = {name: max_vertex_speed(state.x_current.double().numpy(), state.x_previous.double().numpy(),
+                                         self.dt) for name, state in self.states.items()}
+        return plan_frame(self.analysis, config or self.config, motion, self.solver_config.max_iterations,
+                          self.solver_config.tolerance, speeds, skinned_next, camera)
+
+    def step(self, body_next: np.ndarray, skinned_next: dict[str, np.ndarray], camera: Camera | None = None
+             ) -> FrameResult:
+        """Advance every garment to the next frame.
+
+        Args:
+            body_next: (N, 3) body vertices at t + dt, m.
+            skinned_next: {name: (V, 3)} garments skinned to the body at t + dt (AvatarPoser).
+            camera: the viewer's camera, or None.
+        """
+        if not self.states:
+            raise RuntimeError("call reset() before step()")
+        body_next = np.asarray(body_next, np.float64)
+        plan = self.plan(body_next, skinned_next, camera)
+        surface = SurfaceQuery(body_next, self.body_faces)
+        positions, ms, stats = {}, {}, {}
+        margin = self.config.projection_margin_m
+        dtype = self.solver_config.dtype
+        for name, garment_plan in plan.garments.items():
+            started = time.perf_counter()
+            state, skinned = self.states[name], np.asarray(skinned_next[name], np.float64)
+            if garment_plan.mode == "simulate":
+                x = self._simulate(name, garment_plan.separation_from, garment_plan.max_iterations,
+                                   garment_plan.tolerance, body_next, positions, stats)
+            else:
+                carried = state.x_current.double().numpy() + (skinned - self._skinned[name])
+                if garment_plan.mode == "skip":
+                    x = carried
+                else:
+                    x, _ = project_out_of_body(carried, body_next, self.body_faces, margin, surface)
+                moving = garment_plan.mode == "skin_and_project"
+                self.states[name] = ClothState(torch.as_tensor(x, dtype=dtype),
+                                               state.x_current if moving else torch.as_tensor(x, dtype=dtype))
+            positions[name] = x
+            ms[name] = 1e3 * (time.perf_counter() - started)
+        self._body_frames = (self._body_frames + [body_next])[-2:]
+        self._skinned = {name: np.asarray(skinned_next[name], np.float64) for name in self.garments}
+        return FrameResult(positions, plan, ms, stats)
+
+    def _simulate(self, name: str, separation_from: tuple[str, ...], max_iterations: int, tolerance: float,
+                  body_next: np.ndarray, positions: dict[str, np.ndarray], stats: dict[str, StepStats]
+                  ) -> np.ndarray:
+        solver = self.solvers[name]
+        solver.config = replace(self.solver_config, max_iterations=max_iterations, tolerance=tolerance)
+        collider_vertices, collider_faces = body_next, self.body_faces
+        if separation_from:
+            collider_vertices, collider_faces = merge_meshes(
+                (body_next, self.body_faces),
+                *[(positions[inner], self.garments[inner].mesh.faces) for inner in separation_from])
+        state = self.states[name]
+        if self._colliders.get(name) != separation_from:
+            state = ClothState(state.x_current, state.x_previous)  # face indices refer to the old collider
+            self._colliders[name] = separation_from
+        state, stats[name] = solver.step(state, collider_vertices, collider_faces, self.dt)
+        self.states[name] = state
+        return state.x_current.double().numpy()
