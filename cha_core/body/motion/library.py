@@ -140,13 +140,17 @@ def _default_skeleton():
 def print_retarget_errors(fps: float) -> None:
     """Per clip: joint error mean / max (mm) and the worst limb bone's mean direction error (deg) on anny.
 
-    The collar bones are left out of the direction error: they keep anny's clavicle direction
-    by design (see cha_core/body/motion/retarget.py), about 61° from the sources'.
+    The direction error covers the limb and spine bones (thighs, shins, feet, upper arms,
+    forearms, hands, spine, neck, head). The bones that only place a branch (pelvis -> hips,
+    spine3 -> collars, collars -> shoulders) keep anny's rest geometry by design (see
+    cha_core/body/motion/retarget.py) and differ from the sources' by up to ~60°.
     """
     from cha_core.body.motion.retarget import bone_angle_errors_deg, joint_errors_mm
     from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS
 
-    limbs = [index - 1 for index, joint in enumerate(SMPLX_BODY_JOINTS) if index and "collar" not in joint]
+    branch_bones = ("hip", "collar", "shoulder")
+    limbs = [index - 1 for index, joint in enumerate(SMPLX_BODY_JOINTS)
+             if index and not joint.endswith(branch_bones)]
     print(f"{'clip':<26} {'joint mean mm':>13} {'joint max mm':>12} {'worst limb deg':>14}")
     for name in list_clips():
         clip = load_clip(name, fps=fps)
