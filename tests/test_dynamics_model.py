@@ -134,7 +134,7 @@ def test_finite_outputs_on_extreme_inputs(scene, case):
     prediction = model(inputs_for(scene, vertices, previous, body))
     assert torch.isfinite(prediction.total).all()
     # features are clipped, so the output stays bounded by the network, not by the input
-    assert float(prediction.total.abs().max()) < 1e4
+    assert float(prediction.total.detach().abs().max()) < 1e4
 
 
 def test_material_conditioning_changes_the_output(scene):
