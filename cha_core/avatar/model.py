@@ -20,6 +20,21 @@ if TYPE_CHECKING:
 FILE_FORMAT_VERSION = 1
 
 
+def check_triangle_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Raise ValueError unless vertices are finite (N>0, 3) and faces (M>0, 3) integers indexing them."""
+    vertices, faces = np.asarray(vertices), np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise ValueError(f"vertices must be (N>0, 3), got {vertices.shape}")
+    if not np.all(np.isfinite(vertices)):
+        raise ValueError("vertices contain NaN or inf")
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise ValueError(f"faces must be (M>0, 3), got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"faces must be integers, got {faces.dtype}")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(f"face indices must lie in [0, {len(vertices)}), got [{faces.min()}, {faces.max()}]")
+
+
 @dataclass
 class MeshData:
     """A triangle mesh with optional skinning and labels.
@@ -40,15 +55,7 @@ class MeshData:
     def validate(self, bone_count: int | None = None) -> None:
         """Raise ValueError with the reason if the mesh is malformed."""
         vertices, faces = self.vertices, self.faces
-        if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
-            raise ValueError(f"vertices must be (N>0, 3), got {vertices.shape}")
-        if not np.all(np.isfinite(vertices)):
-            raise ValueError("vertices contain NaN or inf")
-        if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-            raise ValueError(f"faces must be (M>0, 3), got {faces.shape}")
-        if faces.min() < 0 or faces.max() >= len(vertices):
-            raise ValueError(f"face indices must lie in [0, {len(vertices)}), got "
-                             f"[{faces.min()}, {faces.max()}]")
+        check_triangle_mesh(vertices, faces)
         count = len(vertices)
         if self.normals is not None and self.normals.shape != (count, 3):
             raise ValueError(f"normals must be ({count}, 3), got {self.normals.shape}")

@@ -5,6 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cha_core.avatar.model import check_triangle_mesh
+
 SEMANTIC_CLASSES: tuple[str, ...] = (
     "background", "skin", "hair", "upper_garment", "lower_garment", "dress", "shoes",
 )
@@ -99,17 +101,7 @@ class Mesh:
     def validate(self) -> None:
         """Raise ValueError with the reason if the mesh is malformed."""
         vertices, faces = np.asarray(self.vertices), np.asarray(self.faces)
-        if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
-            raise ValueError(f"vertices must be (N>0, 3), got {vertices.shape}")
-        if not np.all(np.isfinite(vertices)):
-            raise ValueError("vertices contain NaN or inf")
-        if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-            raise ValueError(f"faces must be (M>0, 3), got {faces.shape}")
-        if not np.issubdtype(faces.dtype, np.integer):
-            raise ValueError(f"faces must be integers, got {faces.dtype}")
-        if faces.min() < 0 or faces.max() >= len(vertices):
-            raise ValueError(f"face indices must lie in [0, {len(vertices)}), got "
-                             f"[{faces.min()}, {faces.max()}]")
+        check_triangle_mesh(vertices, faces)
         count = len(vertices)
         labels = np.asarray(self.labels)
         if labels.shape not in ((), (count,)):
