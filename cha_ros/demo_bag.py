@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from cha_core.data.demo_scene import DemoConfig, build_subject, demo_sequence, scene_meshes, to_camera_frame
 
-START_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z: fixed, so regeneration is byte-stable
+START_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z: fixed, so regeneration gives the same messages
 DEFAULT_BAG = Path("bags/demo")
 DEFAULT_AVATAR = Path("bags/demo_avatar.npz")
 
@@ -56,7 +56,6 @@ def write_demo_bag(bag_path: Path, avatar_path: Path, config: DemoConfig) -> dic
     camera = sequence.camera
     appearance = AppearanceSampler(seed=config.seed).sample()
     poser = AvatarPoser(avatar)
-    rotation, translation = np.asarray(camera.rotation), np.asarray(camera.translation)
     save_avatar(avatar, avatar_path)
 
     if bag_path.exists():
@@ -86,9 +85,9 @@ def write_demo_bag(bag_path: Path, avatar_path: Path, config: DemoConfig) -> dic
                 camera_model=BodyParams.CAMERA_PINHOLE, intrinsics=camera.intrinsics)
             bag.write_message("/recorded/body_params", params, stamp_ns)
             if index % config.ground_truth_every == 0:
-                to_camera = lambda points: (points @ rotation.T + translation).astype(np.float32)
                 frame = conversions.avatar_frame_to_msg(
-                    avatar, index, to_camera(body), [to_camera(g) for g in garments],
+                    avatar, index, camera.to_camera(body).astype(np.float32),
+                    [camera.to_camera(g).astype(np.float32) for g in garments],
                     ["ground_truth"], [0.0], stamp, "camera", effects=[sequence.phases[index]])
                 bag.write_message("/gt/avatar_frame", frame, stamp_ns)
     sizes = {path.name: path.stat().st_size for path in bag_path.iterdir()}
