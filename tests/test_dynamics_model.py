@@ -143,7 +143,7 @@ def test_material_conditioning_changes_the_output(scene):
     silk = model(inputs_for(scene, vertices, vertices, material=MATERIAL_PRESETS["silk"])).total
     denim = model(inputs_for(scene, vertices, vertices, material=MATERIAL_PRESETS["denim"])).total
     assert float((silk - denim).detach().abs().mean()) > 1e-3 * float(silk.detach().abs().mean() + 1e-6)
-    assert float((silk - denim).abs().max()) > 1e-3
+    assert float((silk - denim).detach().abs().max()) > 1e-3
 
 
 def test_inference_api_keeps_two_states_and_rebuilds_graph(scene):
