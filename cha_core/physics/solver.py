@@ -234,19 +234,14 @@ class ClothSolver:
             if residual <= config.tolerance:
                 return x, iteration, True, failures
             fresh = factor is None or residual > config.refactor_ratio * last_residual
-            rhs = gradient[0].double().reshape(-1).numpy()
             if fresh:
                 membrane, bending, collision = element_hessians(x, problem, self._active_faces,
                                                                 self._active_hinges)
-                factor = self._factorise(membrane, bending, collision, inertia_diagonal)
-                direction = -factor.solve(rhs)
-                anticipated = self._anticipated_contact(x, direction, problem)
-                if anticipated is not None:
-                    factor = self._factorise(membrane, bending, collision + anticipated, inertia_diagonal)
-                    direction = -factor.solve(rhs)
-            else:
-                direction = -factor.solve(rhs)
+                factor = splu(self._pattern.assemble(membrane, bending, collision, inertia_diagonal),
+                              permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                              options={"SymmetricMode": True})
             last_residual = residual
+            direction = -factor.solve(gradient[0].double().reshape(-1).numpy())
             direction_t = torch.as_tensor(direction, dtype=x.dtype).reshape(1, -1, 3)
             candidate = self._line_search(x, direction_t, float(energy), float((gradient * direction_t).sum()),
                                           problem)
@@ -259,31 +254,6 @@ class ClothSolver:
             x = candidate
         energy, gradient = self._energy_and_gradient(x, problem)
         return x, config.max_iterations, self._residual(gradient) <= config.tolerance, failures
-
-    def _factorise(self, membrane: torch.Tensor, bending: torch.Tensor, collision: torch.Tensor,
-                   inertia_diagonal: np.ndarray):
-        return splu(self._pattern.assemble(membrane, bending, collision, inertia_diagonal),
-                    permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-
-    def _anticipated_contact(self, x: torch.Tensor, direction: np.ndarray, problem: StepProblem
-                             ) -> torch.Tensor | None:
-        """Collision blocks (V, 3, 3) for vertices outside the margin that the Newton step
-        would carry inside it, or None when there are none.
-
-        Such vertices have no collision curvature at x, so the step ignores the contact and
-        the line search has to cut it to a fraction; linearising the hinge at the predicted
-        depth instead (6k (ε − d(x + Δx)) n nᵀ, an overestimate that shortens the step along n
-        only) lets the re-solved step stop near the margin.
-        """
-        normals = problem.contact_normals[0].double()
-        positions = x[0].detach().double()
-        distance = ((positions - problem.contact_points[0].double()) * normals).sum(-1)
-        predicted = distance + (torch.as_tensor(direction).reshape(-1, 3) * normals).sum(-1)
-        margin = problem.collision_margin
-        depth = torch.where(distance > margin, torch.clamp(margin - predicted, min=0.0), torch.zeros_like(distance))
-        if not bool((depth > 0).any()):
-            return None
-        return (6.0 * problem.collision_stiffness * depth)[:, None, None] * normals[:, :, None] * normals[:, None, :]
 
     def _line_search(self, x: torch.Tensor, direction: torch.Tensor, energy: float, slope: float,
                      problem: StepProblem) -> torch.Tensor | None:
