@@ -42,7 +42,22 @@ def camera_info_msg(camera, stamp):
 
 
 def write_demo_bag(bag_path: Path, avatar_path: Path, config: DemoConfig) -> dict:
-    """Render the demo and write the bag and avatar file; returns sizes and timings."""
+    """Render the demo and write the bag and avatar file; returns sizes and timings.
+
+    Runs torch on one thread: float32 sums round differently with other thread counts, which
+    would move silhouette pixels between regenerations.
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _write_demo_bag(bag_path, avatar_path, config)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _write_demo_bag(bag_path: Path, avatar_path: Path, config: DemoConfig) -> dict:
     from cha_core.avatar import save_avatar
     from cha_core.drive.poser import AvatarPoser
     from cha_core.render import AppearanceSampler, Renderer

@@ -24,10 +24,7 @@ def test_regenerated_demo_matches_the_shipped_bag(tmp_path):
         assert old[:3] == new[:3], "same topic, type and log time"
         old_msg, new_msg = BagReader.deserialize(old[1], old[3]), BagReader.deserialize(new[1], new[3])
         if old[0] == "/camera/image_raw":
-            # Rasterisation may round a few edge pixels differently (one level) depending on
-            # the process's threading state; any change of geometry or appearance moves far more.
-            difference = np.abs(image_to_array(old_msg).astype(int) - image_to_array(new_msg).astype(int))
-            assert (difference > 1).mean() < 1e-4 and difference.mean() < 0.01
+            np.testing.assert_array_equal(image_to_array(old_msg), image_to_array(new_msg))
         elif old[0] == "/recorded/body_params":
             np.testing.assert_allclose(body_params_from_msg(old_msg).body_pose, body_params_from_msg(new_msg).body_pose,
                                        atol=1e-6)
