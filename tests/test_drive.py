@@ -198,14 +198,6 @@ def _weight_on(mesh: MeshData, bones: np.ndarray) -> np.ndarray:
     return (mesh.skin_weights * np.isin(mesh.skin_bones, bones)).sum(axis=1)
 
 
-@pytest.fixture
-def single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_zero_pose_is_the_t_pose_shifted_by_transl(body_avatar):
     poser = AvatarPoser(body_avatar)
     body, garments = poser.pose(SmplxParams())
