@@ -336,37 +336,6 @@ def _face_min_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return corner_angles(vertices, faces).min(axis=1)
 
 
-def collapse_short_boundary_edges(vertices: np.ndarray, faces: np.ndarray, min_length: float
-                                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Merge the two ends of boundary edges shorter than min_length into their midpoint.
-
-    Level-set cuts leave arbitrarily short segments on the boundary that the remesher keeps.
-    An edge is collapsed only when its ends share exactly one neighbour (the link condition
-    for a boundary edge, so the mesh stays manifold) and no other collapse this call touches
-    either end.
-    """
-    vertices = vertices.copy()
-    edges, counts = edges_with_counts(faces)
-    boundary_edges = edges[counts == 1]
-    length = np.linalg.norm(vertices[boundary_edges[:, 0]] - vertices[boundary_edges[:, 1]], axis=1)
-    neighbours = adjacency(len(vertices), faces).tolil().rows
-    touched = np.zeros(len(vertices), bool)
-    target = np.arange(len(vertices))
-    for index in np.argsort(length):
-        if length[index] >= min_length:
-            break
-        a, b = (int(x) for x in boundary_edges[index])
-        if touched[a] or touched[b] or len(set(neighbours[a]) & set(neighbours[b])) != 1:
-            continue
-        for vertex in (a, b, *neighbours[a], *neighbours[b]):
-            touched[vertex] = True
-        vertices[a] = 0.5 * (vertices[a] + vertices[b])
-        target[b] = a
-    faces = target[faces]
-    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
-    return compact(vertices, faces[keep])
-
-
 def remove_boundary_slivers(vertices: np.ndarray, faces: np.ndarray, min_angle_deg: float = 10.0,
                             passes: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Delete thin faces on the boundary (min angle below min_angle_deg).
