@@ -82,7 +82,16 @@ class BagPlayer(Node):
         super().__init__("bag_player")
         self.bag_path = declare(self, "bag", "", "bag directory or .mcap file to replay")
         self.rate = float(declare(self, "rate", 1.0, "playback speed factor (2.0 = twice as fast)"))
-        self.loop = declare(self, "loop", False, "restart at the end of the bag")
+        self.loop = declare(self, "loop", False, "restart at the end of the bag, forever")
+        self.passes = declare(self, "passes", 1, "times the bag is played (loop: forever)")
+        self.replay_after_topic = declare(self, "replay_after_topic", "",
+                                          "before each pass after the first, wait for a message on this latched "
+                                          "topic (e.g. /avatar: pass 1 builds the avatar, pass 2 animates it)")
+        self.replay_wait_timeout_s = float(declare(self, "replay_wait_timeout_s", 600.0,
+                                                   "longest wait for replay_after_topic, s (then play anyway)"))
+        self.replay_delay_s = float(declare(self, "replay_delay_s", 0.0,
+                                            "seconds between the replay_after_topic message and the next pass "
+                                            "(time for its consumers to get ready)"))
         self.start_delay_s = float(declare(self, "start_delay_s", 1.0,
                                            "seconds to wait after creating publishers (matching)"))
         self.publish_clock = declare(self, "publish_clock", True, "publish the bag time on /clock")
@@ -103,6 +112,9 @@ class BagPlayer(Node):
             raise ValueError("parameter 'bag' is required")
         if not self.rate > 0.0:
             raise ValueError(f"rate must be > 0, got {self.rate}")
+        if self.passes < 1 or self.replay_delay_s < 0:
+            raise ValueError(f"need passes >= 1 and replay_delay_s >= 0, got {self.passes}, {self.replay_delay_s}")
+        self.replay_signal_received = False
         self.reader = BagReader(self.bag_path)
         bag_topics = self.reader.topics()
         missing = [topic for topic in selected if topic not in bag_topics]
@@ -157,6 +169,32 @@ class BagPlayer(Node):
                 self.get_logger().warning(f"{topic}: {self.count_subscribers(topic)} of {wanted} subscribers "
                                           f"after {self.wait_timeout_s:.0f} s; starting anyway")
 
+    def wait_for_replay_signal(self) -> None:
+        """Block (spinning) until a message is on replay_after_topic or the wait times out."""
+        deadline = time.monotonic() + self.replay_wait_timeout_s
+        topic = self.resolve_topic_name(self.replay_after_topic)
+        self.get_logger().info(f"waiting up to {self.replay_wait_timeout_s:.0f} s for a message on {topic} "
+                               "before the next pass")
+        type_name = None
+        while type_name is None and time.monotonic() < deadline:
+            type_name = next((types[0] for name, types in self.get_topic_names_and_types() if name == topic), None)
+            rclpy.spin_once(self, timeout_sec=0.1)
+        if type_name is not None:
+            subscription = self.create_subscription(get_message(type_name), topic, self._on_replay_signal,
+                                                    LATCHED, raw=True)
+            while not self.replay_signal_received and time.monotonic() < deadline:
+                rclpy.spin_once(self, timeout_sec=0.1)
+            self.destroy_subscription(subscription)
+        if self.replay_signal_received:
+            self.get_logger().info(f"{topic} arrived: next pass in {self.replay_delay_s:.1f} s")
+            self._wait(time.monotonic() + self.replay_delay_s)
+        else:
+            self.get_logger().warning(f"no message on {topic} after {self.replay_wait_timeout_s:.0f} s; playing anyway")
+        self.replay_signal_received = False
+
+    def _on_replay_signal(self, _) -> None:
+        self.replay_signal_received = True
+
     def play_once(self, deadline_s: float) -> int:
         """Publish the bag once (until the monotonic deadline); returns the number of messages published."""
         schedule = None
@@ -188,11 +226,15 @@ class BagPlayer(Node):
         self.wait_for_subscribers()
         self._wait(time.monotonic() + self.start_delay_s)
         deadline_s = time.monotonic() + self.duration_s if self.duration_s > 0 else float("inf")
+        played = 0
         while True:
             published = self.play_once(deadline_s)
-            self.get_logger().info(f"end of bag: {published} messages published")
-            if not self.loop or time.monotonic() >= deadline_s:
+            played += 1
+            self.get_logger().info(f"end of bag (pass {played}): {published} messages published")
+            if (not self.loop and played >= self.passes) or time.monotonic() >= deadline_s:
                 break
+            if self.replay_after_topic:
+                self.wait_for_replay_signal()
         # Reliable messages still in flight when the process exits are lost: let them go out.
         self._wait(time.monotonic() + 0.5)
         if not self.exit_on_end:

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 def live_graph(seconds: float, out: Path) -> dict:
     """The demo graph with its bag player turned into a looping, restamping live source."""
-    graph = yaml.safe_load((REPO / "config/graph_demo.yaml").read_text())
+    graph = yaml.safe_load((REPO / "config/graph_saved_avatar.yaml").read_text())
     nodes = []
     for node in graph["nodes"]:
         if node["name"] == "hps" and node.get("when") == "camera":

@@ -1,11 +1,13 @@
 """`cha demo`: the embedded default end to end.
 
-Replays bags/demo through the launched graph (config/graph_demo.yaml): the saved avatar
-bags/demo_avatar.npz is animated by the dynamics node (garments by the dynamics network and
-the global optimisation, or --solver). Writes the rerun recording out/demo.rrd and the session
-bag out/session, then prints the per-stage latency table (the dynamics node's stages: posing,
-dynamics, global_opt). With --serve the rerun web viewer is served on 127.0.0.1 and the graph
-keeps running after the bag until Ctrl-C.
+Replays bags/demo through the whole pipeline (config/graph_demo.yaml): pass 1 selects the
+keyframes and builds the avatar from them (reconstructor -> segmenter -> recovery; saved under
+out/avatars), pass 2 animates it with the dynamics node (garments by the dynamics network and
+the global optimisation, or --solver). --saved-avatar skips the building and animates the
+saved avatar bags/demo_avatar.npz instead (config/graph_saved_avatar.yaml). Writes the rerun
+recording out/demo.rrd and the session bag out/session, then prints the per-stage latency
+table. With --serve the rerun web viewer is served on 127.0.0.1 and the graph keeps running
+after the bag until Ctrl-C.
 """
 from __future__ import annotations
 
@@ -29,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=600.0, help="stop the graph after this many seconds")
     parser.add_argument("--solver", choices=SOLVERS, help="garment solver of the dynamics node "
                         "(default: config/dynamics.yaml's, network+global)")
+    parser.add_argument("--saved-avatar", action="store_true",
+                        help="animate bags/demo_avatar.npz instead of building the avatar from the bag")
     parser.add_argument("--checkpoint", help="dynamics network checkpoint (default: the shipped one)")
     args = parser.parse_args(argv)
     if not Path(args.bag).is_dir():
@@ -38,19 +42,25 @@ def main(argv: list[str] | None = None) -> int:
     shutil.rmtree(session, ignore_errors=True)
     args.out.mkdir(parents=True, exist_ok=True)
     overrides = [f"recorder.output={session}", f"rerun_bridge.output={args.out / 'demo.rrd'}"]
+    graph = REPO / ("config/graph_saved_avatar.yaml" if args.saved_avatar else "config/graph_demo.yaml")
+    if not args.saved_avatar:
+        overrides.append(f"avatar_store.save_dir={args.out / 'avatars'}")
     if args.serve:
         overrides += ["rerun_bridge.mode=serve", "bag_player.exit_on_end=false"]
     if args.solver:
         overrides.append(f"dynamics.solver={args.solver}")
     if args.checkpoint:
         overrides.append(f"dynamics.checkpoint={Path(args.checkpoint).resolve()}")
-    launch_args = [str(REPO / "config/graph_demo.yaml"), "--bag", args.bag, "--timeout", str(args.timeout)]
+    launch_args = [str(graph), "--bag", args.bag, "--timeout", str(args.timeout)]
     for override in overrides:
         launch_args += ["--set", override]
     code = launcher.main(launch_args)
     if code != 0:
         return code
     print(f"\nrerun recording: {args.out / 'demo.rrd'} (open with: .venv/bin/rerun {args.out / 'demo.rrd'})")
-    print(f"session bag: {session}\n")
+    print(f"session bag: {session}")
+    if not args.saved_avatar:
+        print(f"built avatars: {args.out / 'avatars'}")
+    print()
     print(analyse_session(session).table())
     return 0

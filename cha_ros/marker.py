@@ -23,6 +23,22 @@ GARMENT_RGBA = ((0.20, 0.45, 0.80, 1.0), (0.80, 0.30, 0.25, 1.0), (0.30, 0.65, 0
 """Colour of the i-th garment (cycled)."""
 
 
+CLASS_RGBA = {"background": (0.5, 0.5, 0.5, 1.0), "skin": BODY_RGBA, "hair": (0.25, 0.18, 0.12, 1.0),
+              "upper_garment": GARMENT_RGBA[0], "lower_garment": GARMENT_RGBA[1], "dress": GARMENT_RGBA[4],
+              "shoes": (0.15, 0.15, 0.15, 1.0)}
+"""Colour of each segmentation class (SEMANTIC_CLASSES names), garments as in mesh_colors."""
+
+
+def label_colors(labels: np.ndarray, class_names: list[str]) -> np.ndarray:
+    """(N, 4) uint8 RGBA per vertex from its label (an index into class_names); unknown names grey."""
+    palette = np.array([CLASS_RGBA.get(name, CLASS_RGBA["background"]) for name in class_names] or
+                       [CLASS_RGBA["background"]])
+    labels = np.asarray(labels, np.int64)
+    if labels.size and (labels.min() < 0 or labels.max() >= len(palette)):
+        raise ValueError(f"labels must index the {len(palette)} class names, got [{labels.min()}, {labels.max()}]")
+    return np.round(255 * palette[labels]).astype(np.uint8)
+
+
 def mesh_colors(garment_count: int) -> list[tuple[float, float, float, float]]:
     """RGBA in [0, 1] of the body, then of each garment."""
     return [BODY_RGBA] + [GARMENT_RGBA[i % len(GARMENT_RGBA)] for i in range(garment_count)]

@@ -2,10 +2,12 @@
 /diagnostics reporting, dropping bad messages, and main()."""
 from __future__ import annotations
 
+import contextlib
 import sys
+import threading
 import time
 from collections import deque
-from typing import Callable
+from typing import Any, Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -104,6 +106,83 @@ def guarded(diagnostics: Diagnostics, what: str, callback: Callable) -> Callable
         return None
 
     return wrapper
+
+
+class LatestWorker:
+    """Runs slow work (seconds to minutes) off the executor thread, on the newest input only.
+
+    `submit(item)` queues an item; one submitted while another waits replaces it, so a run
+    always starts on the newest. An item waits `settle_s` unreplaced before it starts (a burst
+    of quickly improving inputs runs once). The thread first enters `context()` (e.g. a
+    Renderer, whose GL context belongs to the thread) and calls `work(resource, item)` for each
+    item; an exception from work or context goes to `on_error(error)` and the thread goes on
+    (a failed context ends it). `stop()` ends the thread after the current run.
+    """
+
+    def __init__(self, name: str, work: Callable[[Any, Any], None], on_error: Callable[[Exception], None],
+                 settle_s: float = 0.0, context: Callable[[], contextlib.AbstractContextManager] | None = None):
+        if not settle_s >= 0.0:
+            raise ValueError(f"settle_s must be >= 0, got {settle_s}")
+        self._work, self._on_error, self._settle_s = work, on_error, settle_s
+        self._context = context or contextlib.nullcontext
+        self._wake = threading.Condition()
+        self._pending: tuple[Any, float] | None = None
+        self._stopping = False
+        self.busy = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stopping
+
+    @property
+    def pending(self):
+        """The item waiting to run (None when none waits)."""
+        with self._wake:
+            return None if self._pending is None else self._pending[0]
+
+    def submit(self, item) -> bool:
+        """Queue item (newest wins); True when it replaced an item still waiting."""
+        with self._wake:
+            replaced = self._pending is not None
+            self._pending = (item, time.monotonic())
+            self._wake.notify()
+        return replaced
+
+    def stop(self) -> None:
+        with self._wake:
+            self._stopping = True
+            self._wake.notify()
+
+    def _next(self):
+        with self._wake:
+            while not self._stopping:
+                if self._pending is None:
+                    self._wake.wait()
+                    continue
+                item, submitted = self._pending
+                remaining = submitted + self._settle_s - time.monotonic()
+                if remaining > 0:
+                    self._wake.wait(remaining)
+                    continue
+                self._pending = None
+                self.busy = True
+                return item
+        return None
+
+    def _run(self) -> None:
+        try:
+            with self._context() as resource:
+                while (item := self._next()) is not None:
+                    try:
+                        self._work(resource, item)
+                    except Exception as error:  # noqa: BLE001 - a failed run must not end the worker
+                        self._on_error(error)
+                    finally:
+                        self.busy = False
+        except Exception as error:  # noqa: BLE001 - e.g. no GL context: reported, the node stays up
+            self._on_error(error)
 
 
 def run_node(node_class: type[Node], argv: list[str] | None = None) -> int:

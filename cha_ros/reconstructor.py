@@ -2,14 +2,14 @@
 avatar mesh (cha_core.recon) and publishes it latched as cha_msgs/TriangleMesh, with
 per-vertex skin weights from the nearest body vertex.
 
-A reconstruction takes tens of seconds to minutes on a CPU, so it runs in a worker thread:
-the node keeps validating messages and publishing /diagnostics meanwhile. A keyframe set that
-arrives during a run replaces any set still waiting; the newest one runs next.
+A reconstruction takes tens of seconds to minutes on a CPU, so it runs in a worker thread
+(node_tools.LatestWorker): the node keeps validating messages and publishing /diagnostics
+meanwhile. A keyframe set that arrives during a run replaces any set still waiting; the newest
+one runs next, once it has stood `settle_s` unreplaced.
 """
 from __future__ import annotations
 
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -24,7 +24,7 @@ from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, Reconstructor, ma
 from cha_core.recon.surface import ExtractionConfig
 from cha_core.render import Renderer
 from cha_ros.conversions import KeyframeInputs, keyframe_inputs_from_msg, mesh_to_msg
-from cha_ros.node_tools import LATCHED, Diagnostics, declare, guarded, run_node
+from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, guarded, run_node
 
 def shipped_implicit_path(fusion: str) -> Path:
     return WEIGHTS_DIR / ("implicit.pt" if fusion == "attention" else f"implicit_{fusion}.pt")
@@ -64,49 +64,28 @@ class ReconstructorNode(Node):
                                                            "metres around the body box searched for clothing"))
         avatar = load_avatar(body_avatar) if body_avatar else make_body_avatar(None, "mean_body")
         self.body = BodyPrior.from_avatar(avatar)
+        settle_s = declare(self, "settle_s", 1.0, "seconds a keyframe set must stand unreplaced before its "
+                           "reconstruction starts (the frame selector improves a set in quick bursts)")
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(TriangleMesh, "canonical_mesh", LATCHED)
         self.create_subscription(KeyframeSet, "keyframes",
                                  guarded(self.diagnostics, "keyframes", self.on_keyframes), LATCHED)
-        self.wake = threading.Condition()
-        self.pending: tuple[KeyframeInputs, object] | None = None
-        self.stopping = False
         self.reconstructions = 0
         self.diagnostics.ok("waiting for keyframes", reconstructions=0, busy=False)
-        self.worker = threading.Thread(target=self.work, name="reconstructor", daemon=True)
-        self.worker.start()
+        self.worker = LatestWorker("reconstructor", self.reconstruct, self.on_failure, settle_s, Renderer)
 
     def on_keyframes(self, msg: KeyframeSet) -> None:
         inputs = keyframe_inputs_from_msg(msg)
-        with self.wake:
-            replaced = self.pending is not None
-            self.get_logger().info(f"queued {len(inputs.images)} keyframes"
-                                   + (" (replacing a set still waiting)" if replaced else ""))
-            self.pending = (inputs, msg.header.stamp)
-            self.wake.notify()
+        replaced = self.worker.submit((inputs, msg.header.stamp))
+        self.get_logger().info(f"queued {len(inputs.images)} keyframes"
+                               + (" (replacing a set still waiting)" if replaced else ""))
 
-    def work(self) -> None:
-        try:
-            renderer = Renderer()
-        except Exception as error:  # noqa: BLE001 - no GL context: say so on /diagnostics, keep the node up
-            self.diagnostics.drop("renderer", f"cannot create the body-prior renderer: {error}")
-            return
-        with renderer:
-            while True:
-                with self.wake:
-                    while self.pending is None and not self.stopping:
-                        self.wake.wait()
-                    if self.stopping:
-                        return
-                    (inputs, stamp), self.pending = self.pending, None
-                try:
-                    self.reconstruct(renderer, inputs, stamp)
-                except Exception as error:  # noqa: BLE001 - a failed run must not end the worker
-                    self.diagnostics.drop("keyframes", f"{type(error).__name__}: {error}")
-                if self.stopping:
-                    return
+    def on_failure(self, error: Exception) -> None:
+        self.diagnostics.drop("keyframes", f"{type(error).__name__}: {error}")
+        self.diagnostics.ok(busy=False)
 
-    def reconstruct(self, renderer: Renderer, inputs: KeyframeInputs, stamp) -> None:
+    def reconstruct(self, renderer: Renderer, item: tuple[KeyframeInputs, object]) -> None:
+        inputs, stamp = item
         selected = select_evenly(len(inputs.images), self.max_frames)
         self.diagnostics.ok("reconstructing", busy=True)
         log = self.get_logger()
@@ -126,7 +105,7 @@ class ReconstructorNode(Node):
         seconds.update(mesh.seconds)
         msg = mesh_to_msg(MeshData(vertices=mesh.vertices, faces=mesh.faces, skin_bones=mesh.skin_bones,
                                    skin_weights=mesh.skin_weights), frame_id="canonical", stamp=stamp)
-        if self.stopping:
+        if self.worker.stopping:
             return
         self.publisher.publish(msg)
         self.reconstructions += 1
@@ -140,9 +119,7 @@ class ReconstructorNode(Node):
         self.diagnostics.publish()  # the timing of this run, before the next run starts
 
     def destroy_node(self) -> None:
-        with self.wake:
-            self.stopping = True
-            self.wake.notify()
+        self.worker.stop()
         super().destroy_node()
 
 

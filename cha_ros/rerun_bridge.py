@@ -5,10 +5,11 @@ Modes (`mode`): 'save' writes an .rrd file (`output`); 'serve' starts a web view
 to an existing viewer at `url`.
 
 Topics: sub `camera/image_raw` (sensor_msgs/Image, SENSOR_STREAM), `keyframes`
-(cha_msgs/KeyframeSet, LATCHED), `avatar` (cha_msgs/AvatarModel, LATCHED),
-`avatar_frame` (cha_msgs/AvatarFrame, NEWEST_ONLY).
+(cha_msgs/KeyframeSet, LATCHED), `labelled_mesh` (cha_msgs/TriangleMesh with labels, LATCHED),
+`avatar` (cha_msgs/AvatarModel, LATCHED), `avatar_frame` (cha_msgs/AvatarFrame, NEWEST_ONLY).
 
-Entities: camera/image, keyframes/<i> (+ keyframes/<i>/yaw text), avatar/body,
+Entities: camera/image, keyframes/<i> (+ keyframes/<i>/yaw text), canonical/labelled_mesh (the
+segmented reconstruction in the canonical frame, vertex colours by class), avatar/body,
 avatar/garments/<name> (Mesh3D with vertex normals), timings/<stage> (Scalars, ms).
 Timelines: `frame` (frame_index of the latest avatar frame) and `stamp`
 (capture stamp of the message).
@@ -29,8 +30,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 
 from cha_core.drive.mesh_ops import VertexNormals
-from cha_ros.conversions import avatar_frame_vertices, avatar_from_msg, get_message, image_to_array, stamp_to_ns
-from cha_ros.marker import mesh_colors
+from cha_ros.conversions import (avatar_frame_vertices, avatar_from_msg, get_message, image_to_array, mesh_from_msg,
+                                 stamp_to_ns)
+from cha_ros.marker import label_colors, mesh_colors
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY, SENSOR_STREAM, Diagnostics, declare, guarded, run_node
 
 MODES = ("save", "serve", "connect")
@@ -90,6 +92,8 @@ class RerunBridge(Node):
                                      guarded(self.diagnostics, "image", self.on_image), SENSOR_STREAM)
         self.create_subscription(get_message("cha_msgs/KeyframeSet"), "keyframes",
                                  guarded(self.diagnostics, "keyframes", self.on_keyframes), LATCHED)
+        self.create_subscription(get_message("cha_msgs/TriangleMesh"), "labelled_mesh",
+                                 guarded(self.diagnostics, "labelled_mesh", self.on_labelled_mesh), LATCHED)
         self.create_subscription(get_message("cha_msgs/AvatarModel"), "avatar",
                                  guarded(self.diagnostics, "avatar", self.on_avatar), LATCHED)
         self.create_subscription(get_message("cha_msgs/AvatarFrame"), "avatar_frame",
@@ -138,6 +142,16 @@ class RerunBridge(Node):
             self.recording.log(f"keyframes/{index}/yaw", rr.TextDocument(
                 f"yaw {math.degrees(msg.yaw[index]):.1f} deg: {msg.reasons[index]}"))
         self.get_logger().info(f"logged {count} keyframes")
+
+    def on_labelled_mesh(self, msg) -> None:
+        mesh = mesh_from_msg(msg)
+        if mesh.labels is None:
+            raise ValueError("labelled_mesh carries no labels")
+        colors = label_colors(mesh.labels, mesh.class_names)
+        self._set_time(msg.header.stamp)
+        self.recording.log("canonical/labelled_mesh", rr.Mesh3D(
+            vertex_positions=mesh.vertices, triangle_indices=mesh.faces.astype(np.uint32), vertex_colors=colors))
+        self.get_logger().info(f"logged the labelled canonical mesh ({len(mesh.vertices)} vertices)")
 
     def on_avatar(self, msg) -> None:
         if self.topology is not None and self.topology.key == (msg.avatar_id, int(msg.version)):

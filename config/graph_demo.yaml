@@ -1,10 +1,14 @@
-# The CHA-ROS pipeline as far as it is built: camera (or bag) -> HPS -> frame selector,
-# saved avatar -> dynamics (posed body + simulated garments) -> rerun, everything recorded.
+# The whole CHA-ROS pipeline: camera (or bag) -> HPS -> frame selector -> reconstructor
+# (canonical clothed mesh) -> segmenter (inner body + garments) -> recovery (rest-state
+# garments: the animatable avatar on /avatar, saved under out/avatars by the avatar store)
+# -> dynamics (posed body + simulated garments) -> rerun, everything recorded.
 #   cha launch config/graph_demo.yaml --bag bags/demo              (replay, sim time)
 #   cha launch config/graph_demo.yaml --camera-topic /my/camera    (live camera)
-# `cha demo` runs the first form with the outputs under out/ and prints a latency table.
+# On a bag, pass 1 selects the keyframes and the avatar is built from them (about a minute on
+# 2 CPU cores); the player waits for /avatar, then pass 2 animates it. `cha demo` runs the
+# first form with the outputs under out/ and prints a latency table.
 camera_topic: /camera/image_raw
-grace_s: 2.0
+grace_s: 3.0
 nodes:
   - name: bag_player
     module: cha_ros.bag_player
@@ -13,16 +17,17 @@ nodes:
     params:
       bag: ${bag}
       start_delay_s: 1.0
+      passes: 2
+      replay_after_topic: /avatar
+      replay_wait_timeout_s: 600.0
+      # the dynamics node prepares a new avatar in about 4 s on 2 loaded cores
+      replay_delay_s: 8.0
       # hps, frame_selector, rerun_bridge and recorder on the images; frame_selector,
-      # dynamics and recorder on body_params; rerun_bridge and recorder on avatar_frame.
-      wait_for_subscribers: [/camera/image_raw:4, /recorded/body_params, /body_params:3, /avatar_frame:2]
-      wait_timeout_s: 20.0
-
-  - name: avatar_store
-    module: cha_ros.avatar_store
-    params_files: [avatar_store.yaml]
-    params:
-      load: bags/demo_avatar.npz
+      # dynamics and recorder on body_params; reconstructor, segmenter and recorder on the
+      # keyframes; rerun_bridge and recorder on avatar_frame.
+      wait_for_subscribers: [/camera/image_raw:4, /recorded/body_params, /body_params:3, /keyframes:3,
+                             /avatar_frame:2]
+      wait_timeout_s: 30.0
 
   # Replay of the bag's recorded parameters; MediaPipe on a live camera.
   - name: hps
@@ -43,7 +48,30 @@ nodes:
     module: cha_ros.frame_selector
     params_files: [frame_selector.yaml]
 
-  # Garments by the dynamics network + global optimisation (config/dynamics.yaml: solver, checkpoint).
+  # The person's body model fit (its shape; the file's garments are not used).
+  - name: reconstructor
+    module: cha_ros.reconstructor
+    params_files: [reconstructor.yaml]
+    params:
+      body_avatar: bags/demo_avatar.npz
+
+  - name: segmenter
+    module: cha_ros.segmenter
+    params_files: [segmenter.yaml]
+    params:
+      body_avatar: bags/demo_avatar.npz
+
+  - name: recovery
+    module: cha_ros.recovery
+    params_files: [recovery.yaml]
+
+  # Saves every new avatar (and applies /avatar_edit commands to it).
+  - name: avatar_store
+    module: cha_ros.avatar_store
+    params_files: [avatar_store.yaml]
+    params:
+      save_dir: out/avatars
+
   - name: dynamics
     module: cha_ros.dynamics_node
     params_files: [dynamics.yaml]
@@ -59,5 +87,6 @@ nodes:
     params:
       output: out/session
       log_clock: system
-      topics: [/camera/image_raw, /camera/camera_info, /recorded/body_params, /body_params, /keyframes, /avatar,
-               /avatar_frame, /avatar_marker, /diagnostics]
+      topics: [/camera/image_raw, /camera/camera_info, /recorded/body_params, /body_params, /keyframes,
+               /canonical_mesh, /labelled_mesh, /segmented_avatar, /avatar, /avatar_frame, /avatar_marker,
+               /diagnostics]

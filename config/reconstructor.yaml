@@ -19,6 +19,9 @@
     image_size: 128
     # Metres around the body's box searched for clothing (loose garments reach past it).
     padding: 0.15
+    # Seconds a keyframe set must stand unreplaced before its reconstruction starts (the
+    # frame selector improves a set in quick bursts: the demo bag's two sets come 0.1 s apart).
+    settle_s: 1.0
     # Avatar .npz whose anny body the clothing is reconstructed around (the HPS subject's
     # shape); empty = the mean anny body.
     body_avatar: ""

@@ -55,7 +55,10 @@ def test_vertices_starting_inside_the_body_are_pushed_out():
     vertices, faces = open_tube(radius=0.104)
     wrinkled = bunch_wrinkles(vertices, faces, amplitude=0.008, wavelength=0.06)
     assert max_penetration_depth(wrinkled, *BODY) > 0.003
-    result = recover_rest_state(wrinkled, faces, *BODY, pinned=vertices[:, 1] > 0.449)
+    # frictionless: these folds are excess length along the tube, which must slide out of them
+    # (static friction holds folds that rest on the body, see the recovery module docstring)
+    result = recover_rest_state(wrinkled, faces, *BODY, RecoveryConfig(friction_stiffness=0.0),
+                                pinned=vertices[:, 1] > 0.449)
     assert result.min_signed_distance_before < 0 < result.min_signed_distance_after
     assert result.wrinkle_energy_after < 0.5 * result.wrinkle_energy_before
 
@@ -135,6 +138,7 @@ def test_wrinkled_data_engine_tshirt_loses_its_wrinkle_energy():
     from cha_core.body.body_avatar import make_body_avatar
     from cha_core.cloth.edge_collapse import EdgeCollapseConfig, collapse_edges
     from cha_core.garments import make_garment
+    from cha_core.garments.geometry import SurfaceQuery
 
     avatar = make_body_avatar(None, "recovery-test")
     body = avatar.body.vertices.astype(np.float64), avatar.body.faces
@@ -148,5 +152,8 @@ def test_wrinkled_data_engine_tshirt_loses_its_wrinkle_energy():
     assert excess_before > 0
     assert recovered.wrinkle_energy_after - rest.wrinkle_energy_after < 0.25 * excess_before
     assert recovered.min_signed_distance_after > 0
-    assert (np.linalg.norm(recovered.vertices - rest.vertices, axis=1).mean()
-            < 0.6 * np.linalg.norm(wrinkled - coarse.vertices, axis=1).mean())
+    # Static friction keeps the shirt where it rests: 5.4 mm (mean) from the template surface,
+    # against 15.1 mm on a frictionless body, where gravity slides it down (45 mm from the template).
+    template = SurfaceQuery(coarse.vertices.astype(np.float64), coarse.faces)
+    assert np.abs(template.nearest(recovered.vertices)[0]).mean() < 0.008
+    assert np.linalg.norm(rest.vertices - coarse.vertices, axis=1).mean() < 0.02

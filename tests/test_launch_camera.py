@@ -25,7 +25,7 @@ def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, tmp_pat
     from cha_ros.conversions import array_to_image, avatar_frame_vertices
     from cha_ros.node_tools import NEWEST_ONLY
 
-    command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_demo.yaml"),
+    command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_saved_avatar.yaml"),
                "--camera-topic", "/test_camera/image", "--timeout", "60",
                "--set", f"recorder.output={tmp_path / 'session'}",
                "--set", f"rerun_bridge.output={tmp_path / 'live.rrd'}"]

@@ -1,4 +1,4 @@
-"""The whole graph on the demo bag, each node in its own process, then a replay of the
+"""The saved-avatar graph (config/graph_saved_avatar.yaml) on the demo bag, each node in its own process, then a replay of the
 recorded session through the same graph with the skinning solver: frames arrive complete, the
 simulated garments are finite, stay out of the body and move differently from skinning, and
 replay is deterministic."""
@@ -21,7 +21,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
 def launch(bag: Path, out: Path, env: dict[str, str], extra: list[str] = ()) -> subprocess.CompletedProcess:
-    command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_demo.yaml"), "--bag", str(bag),
+    command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_saved_avatar.yaml"), "--bag", str(bag),
                "--timeout", "150", "--set", f"recorder.output={out / 'session'}",
                "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", f"bag_player.rate={RATE}", *extra]
     return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=200)

@@ -105,7 +105,7 @@ def test_reconstructs_a_closed_mesh_around_the_clothed_body_and_drops_bad_sets(r
     blank.images[0].width = 0
     probe.keyframes.publish(blank)
     assert spin_until(executor, lambda: probe.errors("zero size"))
-    assert not probe.meshes and node.pending is None and node.reconstructions == 0
+    assert not probe.meshes and node.worker.pending is None and node.reconstructions == 0
 
     probe.keyframes.publish(demo_keyframes)
     assert spin_until(executor, lambda: probe.meshes, timeout=300.0), "no canonical mesh"
@@ -136,7 +136,7 @@ def test_a_newer_set_during_a_run_runs_next_and_replaces_a_waiting_one(rclpy_con
     assert spin_until(executor, lambda: any(values.get("busy") == "True" for _, _, values in probe.diagnostics))
     # the subscription callback itself: the middleware (depth 1) could drop the middle set before it
     node.on_keyframes(demo_keyframe_set(4))   # waits, then is replaced by the next one
-    assert node.pending is not None and len(node.pending[0].images) == 4
+    assert node.worker.pending is not None and len(node.worker.pending[0].images) == 4
     node.on_keyframes(demo_keyframe_set(2))
     assert spin_until(executor, lambda: len(probe.meshes) >= 2, timeout=300.0)
     assert spin_until(executor, lambda: any(values.get("reconstructions") == "2" for _, _, values in probe.diagnostics))
@@ -144,7 +144,7 @@ def test_a_newer_set_during_a_run_runs_next_and_replaces_a_waiting_one(rclpy_con
             if values.get("busy") == "False" and "frames_used" in values}
     assert used == {"1": "3", "2": "2"}
     spin_until(executor, lambda: len(probe.meshes) > 2, timeout=2.0)
-    assert len(probe.meshes) == 2 and node.pending is None
+    assert len(probe.meshes) == 2 and node.worker.pending is None
 
 
 def test_config_file_sets_every_declared_parameter(ros_env):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import socket
 import subprocess
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -14,7 +15,7 @@ from sensor_msgs.msg import Image
 
 from cha_core.body.smplx_layout import SmplxParams
 from cha_ros.conversions import array_to_image, avatar_frame_to_msg, avatar_to_msg, body_params_to_msg, get_message, \
-    ns_to_stamp
+    mesh_to_msg, ns_to_stamp
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY
 from cha_ros.rerun_bridge import RerunBridge, downscale
 from test_drive import make_arm_avatar
@@ -75,11 +76,17 @@ def test_avatar_stream_is_saved_with_meshes_timings_images_and_keyframes(rclpy_c
     frame_pub = probe.create_publisher(AvatarFrame, "avatar_frame", NEWEST_ONLY)
     image_pub = probe.create_publisher(Image, "camera/image_raw", NEWEST_ONLY)
     keyframe_pub = probe.create_publisher(KeyframeSet, "keyframes", LATCHED)
+    labelled_pub = probe.create_publisher(get_message("cha_msgs/TriangleMesh"), "labelled_mesh", LATCHED)
     assert spin_until(executor, lambda: min(p.get_subscription_count() for p in
-                                            (avatar_pub, frame_pub, image_pub, keyframe_pub)) > 0)
+                                            (avatar_pub, frame_pub, image_pub, keyframe_pub, labelled_pub)) > 0)
     avatar = make_arm_avatar()
     avatar_pub.publish(avatar_to_msg(avatar))
     assert spin_until(executor, lambda: bridge.topology is not None)
+    unlabelled = mesh_to_msg(avatar.body)
+    labelled_pub.publish(unlabelled)
+    assert spin_until(executor, lambda: bridge.diagnostics.dropped == 1)
+    labels = (avatar.body.vertices[:, 0] > 0).astype(np.int32)
+    labelled_pub.publish(mesh_to_msg(replace(avatar.body, labels=labels, class_names=["skin", "upper_garment"])))
     keyframe_pub.publish(_keyframes())
     for index in range(FRAMES):
         image_pub.publish(array_to_image(np.full((480, 640, 3), index, np.uint8), ns_to_stamp(BASE_NS + index)))
@@ -88,7 +95,7 @@ def test_avatar_stream_is_saved_with_meshes_timings_images_and_keyframes(rclpy_c
     bad = _arm_frame(avatar, FRAMES)
     bad.body_vertices = bad.body_vertices[:-3]
     frame_pub.publish(bad)
-    assert spin_until(executor, lambda: bridge.diagnostics.dropped == 1)
+    assert spin_until(executor, lambda: bridge.diagnostics.dropped == 2)
     executor.remove_node(bridge)
     bridge.destroy_node()
 
@@ -100,6 +107,7 @@ def test_avatar_stream_is_saved_with_meshes_timings_images_and_keyframes(rclpy_c
     assert rows["/timings/hps"] == FRAMES and rows["/timings/body_driver"] == FRAMES
     assert rows["/camera/image"] >= FRAMES - 2  # newest-only: a frame may replace the one before
     assert all(rows[f"/keyframes/{i}"] >= 1 and rows[f"/keyframes/{i}/yaw"] == 1 for i in range(3))
+    assert rows["/canonical/labelled_mesh"] == 1 and "Mesh3D:vertex_colors" in columns["/canonical/labelled_mesh"]
 
 
 def test_frame_numbers_and_stamps_are_the_time_axes(rclpy_context, executor, tmp_path):

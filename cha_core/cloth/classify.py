@@ -51,6 +51,8 @@ class ClassifyConfig:
     depth_tolerance: metres a vertex may lie behind the rendered depth and still count as seen.
     smoothing_iterations: rounds of 1-ring majority vote.
     min_region_vertices: same-label islands smaller than this are merged into their surroundings.
+    exclusive_outfit: a dress and a separate top + bottom are alternative outfits: the one fewer
+        vertices vote for loses its classes (see exclusive_outfit_scores).
     """
 
     angle_power: float = 1.0
@@ -58,6 +60,7 @@ class ClassifyConfig:
     depth_tolerance: float = 0.01
     smoothing_iterations: int = 2
     min_region_vertices: int = 40
+    exclusive_outfit: bool = True
 
     def validate(self) -> None:
         if self.angle_power < 0 or not 0 <= self.min_cosine < 1 or self.depth_tolerance < 0:
@@ -175,6 +178,25 @@ def vertex_class_scores(faces: np.ndarray, views: list[KeyframeView], renderer: 
     return scores, weights
 
 
+def exclusive_outfit_scores(scores: np.ndarray) -> np.ndarray:
+    """Scores (V, C) with the losing outfit's classes zeroed.
+
+    Where top and bottom meet, a segmentation network often calls a band of pixels "dress"; a
+    person wears either a dress or separates, so when fewer vertices vote dress than upper +
+    lower garment the dress class is dropped; otherwise the lower garment is (a top may be worn
+    over a dress, trousers under it are rarely seen). Vertices left without evidence are filled
+    from their neighbours like unseen ones.
+    """
+    best = np.where(scores.sum(axis=1) > 0, scores.argmax(axis=1), UNOBSERVED)
+    dress_votes = int(np.sum(best == CLASS_IDS["dress"]))
+    separates_votes = int(np.sum((best == CLASS_IDS["upper_garment"]) | (best == CLASS_IDS["lower_garment"])))
+    if dress_votes == 0:
+        return scores
+    scores = scores.copy()
+    scores[:, CLASS_IDS["dress"] if dress_votes < separates_votes else CLASS_IDS["lower_garment"]] = 0.0
+    return scores
+
+
 def _fill_unobserved(labels: np.ndarray, neighbours: sparse.csr_matrix, vertices: np.ndarray) -> np.ndarray:
     """Give UNOBSERVED vertices the majority label of their labelled neighbours, ring by ring; a
     component without any observed vertex takes, per vertex, the nearest observed vertex's label."""
@@ -255,6 +277,8 @@ def label_vertices(scores: np.ndarray, weights: np.ndarray, vertices: np.ndarray
                          f"got {scores.shape} and {weights.shape}")
     if not (np.all(np.isfinite(scores)) and np.all(np.isfinite(weights))):
         raise ValueError("scores or weights contain NaN or inf")
+    if config.exclusive_outfit:
+        scores = exclusive_outfit_scores(scores)
     observed = (weights > 0) & (scores.sum(axis=1) > 0)
     if not observed.any():
         raise ValueError("no keyframe saw any vertex: nothing to label")

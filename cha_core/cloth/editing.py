@@ -31,11 +31,11 @@ from dataclasses import fields, replace
 
 import numpy as np
 
-from cha_core.avatar.model import Avatar, GarmentData, MeshData
+from cha_core.avatar.model import Avatar
 from cha_core.data.subjects import GARMENT_CLASS
-from cha_core.garments import MATERIAL_PRESETS, GarmentBody, Material, transfer_skin_weights
+from cha_core.garments import MATERIAL_PRESETS, GarmentBody, Material
 from cha_core.garments import geometry
-from cha_core.garments.templates import MIN_CLEARANCE_M, enforce_clearance
+from cha_core.garments.templates import push_out_of_body, reskin_garment
 
 MATERIAL_PARAMETERS = tuple(f.name for f in fields(Material) if f.name != "name")
 """Material fields that change_material accepts: density kg/m^2, lame_mu Pa, lame_lambda Pa,
@@ -110,43 +110,18 @@ def transfer_positions(points: np.ndarray, source: GarmentBody, target: GarmentB
     return anchor + np.einsum("pij,pi->pj", _surface_frames(target.query, face, bary), local)
 
 
-def _push_out(body: GarmentBody, vertices: np.ndarray, faces: np.ndarray, inner: list[GarmentData]
-              ) -> np.ndarray:
-    """Smooth clearance pushes (as the templates), then any vertex still nearer the body than
-    the clearance is projected out along the body normal."""
-    vertices = enforce_clearance(body, vertices.astype(np.float64), faces, inner)
-    distance, closest, face, bary = body.query.nearest(vertices)
-    near = distance < MIN_CLEARANCE_M
-    vertices[near] = closest[near] + MIN_CLEARANCE_M * body.query.normal_at(face[near], bary[near])
-    return vertices
-
-
-def _rebuild_garment(garment: GarmentData, body: GarmentBody, vertices: np.ndarray, faces: np.ndarray
-                     ) -> GarmentData:
-    """The garment with a new rest mesh, re-skinned from the body."""
-    bones, weights = transfer_skin_weights(body, vertices, faces)
-    mesh = MeshData(vertices=vertices.astype(np.float32), faces=faces.astype(np.int64),
-                    normals=geometry.vertex_normals(vertices, faces).astype(np.float32),
-                    labels=None, class_names=list(garment.mesh.class_names),
-                    skin_bones=bones, skin_weights=weights)
-    if garment.mesh.labels is not None and len(np.unique(garment.mesh.labels)) == 1:
-        mesh.labels = np.full(len(vertices), garment.mesh.labels[0], garment.mesh.labels.dtype)
-    mesh.validate(body.skeleton.bone_count)
-    return replace(garment, mesh=mesh)
-
-
 def _settle(avatar: Avatar, body: GarmentBody, edited: int, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Put the edited garment's new surface on the avatar (clear of the body and inner layers),
     then push every garment worn over it back outside its inner layers."""
     garments = avatar.garments
     layer = garments[edited].layer
     inner = [g for index, g in enumerate(garments) if g.layer < layer and index != edited]
-    garments[edited] = _rebuild_garment(garments[edited], body, _push_out(body, vertices, faces, inner), faces)
+    garments[edited] = reskin_garment(garments[edited], body, push_out_of_body(body, vertices, faces, inner), faces)
     for index, garment in enumerate(garments):
         if garment.layer > layer:
             below = [g for g in garments if g.layer < garment.layer]
-            moved = _push_out(body, garment.mesh.vertices, garment.mesh.faces, below)
-            garments[index] = _rebuild_garment(garment, body, moved, garment.mesh.faces)
+            moved = push_out_of_body(body, garment.mesh.vertices, garment.mesh.faces, below)
+            garments[index] = reskin_garment(garment, body, moved, garment.mesh.faces)
     avatar.garments = sorted(garments, key=lambda g: g.layer)
     avatar.validate()
 

@@ -13,6 +13,12 @@ template is the static equilibrium of the same cloth on the inner body:
   `contact_refresh` iterations), which also pushes out vertices that start inside it;
 - E_normal (Eq. 13): ‖n̂₁ − n̂₂‖² over neighbouring faces, weight `smoothness_weight` J — it also
   covers hinges whose bending weight is zero because a rest triangle is degenerate;
+- E_friction: static friction, ½ Σ k_v ‖(I − n nᵀ)(x_v − x̂_v)‖² over the vertices within
+  `friction_distance` of the body (n the body normal there, x̂ the reconstructed position,
+  k_v = m_v × `friction_stiffness`): a garment rests on a person by friction. Without it the
+  body is frictionless and gravity slides the cloth down, stretching it (a template T-shirt
+  moved 31 mm in 25 iterations); with it the contact regions stay where they were reconstructed
+  and the hanging parts relax;
 - E_membrane: StVK (Eq. 16) with the reconstructed mesh as the rest metric, × `membrane_scale`.
   Eq. 9 lists no stretching term; without one, gravity and flat bending have no minimum that
   keeps the garment's size (it slides down the body and balloons outwards), so the reconstructed
@@ -28,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pymeshlab
@@ -36,10 +42,11 @@ import torch
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from cha_core.avatar.model import GarmentData, MeshData
+from cha_core.avatar.model import Avatar, GarmentData, MeshData
 from cha_core.cloth.edge_collapse import EdgeCollapseConfig, check_mesh, collapse_edges
 from cha_core.garments.geometry import SurfaceQuery, collapse_short_edges, edges_with_counts, vertex_normals
 from cha_core.garments.materials import Material, resolve_material
+from cha_core.garments.templates import GarmentBody, push_out_of_body, reskin_garment
 from cha_core.physics.bending import bending_energy
 from cha_core.physics.collision import (DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS,
                                         body_contacts, collision_energy)
@@ -62,6 +69,7 @@ class RecoveryConfig:
         parameters (membrane_scale 0: Eq. 9's terms only, see the module docstring).
     smoothness_weight: J per unit of Σ‖n̂₁ − n̂₂‖² (Eq. 13).
     collision_margin m, collision_stiffness J/m³: the body hinge (Eq. 12).
+    friction_stiffness 1/s², friction_distance m: static friction (module docstring; 0: frictionless).
     max_iterations: projected-Newton iterations (body contacts are re-found before each).
     damping_time: s; the Newton matrix gets M/τ² on its diagonal (a proximal step of an implicit
         Euler step of length τ), which keeps it definite where the garment's sliding along the
@@ -82,6 +90,8 @@ class RecoveryConfig:
     smoothness_weight: float = 1e-6
     collision_margin: float = DEFAULT_COLLISION_MARGIN_M
     collision_stiffness: float = DEFAULT_COLLISION_STIFFNESS
+    friction_stiffness: float = 1e5
+    friction_distance: float = 0.01
     gravity: tuple[float, float, float] = STANDARD_GRAVITY
     max_iterations: int = 60
     damping_time: float = 0.5
@@ -96,7 +106,8 @@ class RecoveryConfig:
     def validate(self) -> None:
         resolve_material(self.material)
         for name in ("bending_scale", "membrane_scale", "smoothness_weight", "collision_margin", "energy_rtol",
-                     "collision_stiffness", "merge_distance", "short_edge_fraction"):
+                     "collision_stiffness", "friction_stiffness", "friction_distance", "merge_distance",
+                     "short_edge_fraction"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -201,10 +212,31 @@ class _StaticProblem:
         self.pattern = HessianPattern(topology, self.active_faces, self.all_hinges)
         self.contact_points = self.contact_normals = None
         self.free = torch.ones(1, topology.vertex_count, 1, dtype=torch.float64)
+        self.anchor: torch.Tensor | None = None
+        self.friction_weight = torch.zeros(topology.vertex_count, dtype=torch.float64)
+
+    def set_anchor(self, positions: torch.Tensor) -> None:
+        """The reconstructed positions (1, V, 3) static friction holds contact vertices at."""
+        self.anchor = positions.detach().clone()
 
     def set_contacts(self, contact) -> None:
         self.contact_points = torch.as_tensor(contact.point)[None]
         self.contact_normals = torch.as_tensor(contact.normal)[None]
+        touching = torch.as_tensor(contact.signed_distance < self.config.friction_distance, dtype=torch.float64)
+        self.friction_weight = self.config.friction_stiffness * self.masses[0] * touching
+
+    def friction_energy(self, x: torch.Tensor) -> torch.Tensor:
+        """(1,) ½ Σ k_v ‖(I − n nᵀ)(x_v − x̂_v)‖² (static friction, module docstring)."""
+        offset = x - self.anchor
+        normal_part = (offset * self.contact_normals).sum(dim=-1)
+        tangential_squared = (offset * offset).sum(dim=-1) - normal_part ** 2
+        return 0.5 * (self.friction_weight[None] * tangential_squared).sum(dim=-1)
+
+    def friction_hessian(self) -> torch.Tensor:
+        """(V, 3, 3) k_v (I − n nᵀ) blocks of the friction term."""
+        normals = self.contact_normals[0]
+        projector = torch.eye(3, dtype=normals.dtype)[None] - normals[:, :, None] * normals[:, None, :]
+        return self.friction_weight[:, None, None] * projector
 
     def energy(self, x: torch.Tensor) -> torch.Tensor:
         config = self.config
@@ -215,6 +247,8 @@ class _StaticProblem:
                  + normal_smoothness_energy(x, self.topology, config.smoothness_weight))
         if config.membrane_scale > 0:
             total = total + strain_energy(x, self.topology, self.params)
+        if config.friction_stiffness > 0:
+            total = total + self.friction_energy(x)
         return total[0]
 
     def energy_and_gradient(self, x: torch.Tensor) -> tuple[float, torch.Tensor]:
@@ -240,6 +274,8 @@ class _StaticProblem:
                                          torch.ones(len(hinges), dtype=x.dtype),
                                          torch.tensor(2.0 * config.smoothness_weight, dtype=x.dtype))
         pinned_diagonal = 1e12 * (1.0 - self.free[0, :, 0]).repeat_interleave(3).numpy()
+        if config.friction_stiffness > 0:
+            collision = collision + self.friction_hessian().to(collision.dtype)
         matrix = self.pattern.assemble(membrane, bending + smoothing, collision,
                                        self.damping_diagonal + pinned_diagonal)
         factor = splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
@@ -288,6 +324,7 @@ def recover_rest_state(vertices: np.ndarray, faces: np.ndarray, body_vertices: n
     bending_stiffness = float(problem.params.bending_stiffness[0])
     before = wrinkle_energy(garment_vertices, topology, bending_stiffness)
     x = torch.as_tensor(garment_vertices)[None].clone()
+    problem.set_anchor(x)
     iterations, stalled = 0, False
     while True:
         contact = body_contacts(x[0].numpy(), body_vertices, body_faces, surface=surface)
@@ -358,3 +395,83 @@ def _line_search(problem: _StaticProblem, x: torch.Tensor, direction: torch.Tens
                 return candidate, value
             step *= 0.5
     return None
+
+
+@dataclass(frozen=True)
+class AvatarRecoveryConfig:
+    """Knobs of the recovery stage over a whole avatar.
+
+    recovery: the static recovery of each garment (its material replaces recovery.material).
+    target_vertex_count: garments with more vertices are remeshed by C = L × K edge collapse to
+        this many (0: keep the reconstructed density).
+    remesh_first: collapse before the recovery (default) rather than after it as the paper
+        orders the two: the recovery's Newton solves grow faster than linearly with the vertex
+        count, so remeshing a 10k-vertex reconstructed garment to 3k first makes the stage
+        several times faster, and the recovery then also evens out the collapsed triangles.
+    """
+
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    target_vertex_count: int = 3000
+    remesh_first: bool = True
+
+    def validate(self) -> None:
+        self.recovery.validate()
+        if self.target_vertex_count != 0 and self.target_vertex_count < 16:
+            raise ValueError(f"target_vertex_count must be 0 or >= 16, got {self.target_vertex_count}")
+
+
+@dataclass(frozen=True)
+class GarmentRecoveryReport:
+    """What the recovery did to one garment: vertex counts before/after, wrinkle energy J
+    before/after, the RecoveryResult's convergence, seconds of remeshing and of recovery."""
+
+    name: str
+    vertices_before: int
+    vertices_after: int
+    wrinkle_energy_before: float
+    wrinkle_energy_after: float
+    iterations: int
+    converged: bool
+    remesh_seconds: float
+    recovery_seconds: float
+
+
+def recover_avatar(avatar: Avatar, config: AvatarRecoveryConfig = AvatarRecoveryConfig()
+                   ) -> tuple[Avatar, list[GarmentRecoveryReport]]:
+    """Rest-state templates of every garment of a separated avatar (inner layers first).
+
+    Each garment is remeshed (AvatarRecoveryConfig), recovered against the avatar's inner body
+    with its own material, pushed out to the template clearance from the body and the layers
+    under it, and re-skinned from the inner body. Returns a new Avatar (same id and version,
+    the body unchanged) and one report per garment, in the avatar's garment order.
+    """
+    config.validate()
+    avatar.validate()
+    body = GarmentBody.from_avatar(avatar)
+    body_vertices, body_faces = body.vertices, body.faces
+    remesh = (EdgeCollapseConfig(target_vertex_count=config.target_vertex_count)
+              if config.target_vertex_count else None)
+    recovered_garments: list[GarmentData] = []
+    reports = []
+    for garment in sorted(avatar.garments, key=lambda item: item.layer):
+        count = len(garment.mesh.vertices)
+        needs_remesh = remesh is not None and count > config.target_vertex_count
+        started = time.perf_counter()
+        if needs_remesh and config.remesh_first:
+            collapsed = collapse_edges(garment.mesh.vertices, garment.mesh.faces, remesh)
+            garment = reskin_garment(garment, body, collapsed.vertices, collapsed.faces)
+        remesh_seconds = time.perf_counter() - started
+        rested, result = recover_garment(garment, body_vertices, body_faces, config.recovery,
+                                         remesh if needs_remesh and not config.remesh_first else None)
+        inner = [item for item in recovered_garments if item.layer < garment.layer]
+        vertices = push_out_of_body(body, rested.mesh.vertices, rested.mesh.faces, inner)
+        recovered_garments.append(reskin_garment(rested, body, vertices, rested.mesh.faces))
+        reports.append(GarmentRecoveryReport(garment.name, count, len(vertices), result.wrinkle_energy_before,
+                                             result.wrinkle_energy_after, result.iterations, result.converged,
+                                             remesh_seconds, 1e-3 * result.ms))
+    order = {garment.name: index for index, garment in enumerate(avatar.garments)}
+    recovered_garments.sort(key=lambda item: order[item.name])
+    reports.sort(key=lambda report: order[report.name])
+    rested_avatar = replace(avatar, garments=recovered_garments)
+    rested_avatar.validate()
+    return rested_avatar, reports

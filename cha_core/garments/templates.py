@@ -15,7 +15,7 @@ the nearest body surface point and are diffused over the garment.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -505,7 +505,40 @@ def make_garment(garment_type: str, body: Avatar | GarmentBody, size: GarmentSiz
                     normals=geometry.vertex_normals(vertices, faces).astype(np.float32),
                     skin_bones=bones, skin_weights=weights)
     mesh.validate(prepared.skeleton.bone_count)
-    return GarmentData(name=name or garment_type, garment_type=garment_type, mesh=mesh,
-                       layer=GARMENT_LAYERS[garment_type], material_preset=cloth.name,
-                       density=cloth.density, lame_mu=cloth.lame_mu, lame_lambda=cloth.lame_lambda,
-                       bending_stiffness=cloth.bending_stiffness, thickness=cloth.thickness)
+    return garment_with_material(name or garment_type, garment_type, mesh, cloth)
+
+
+def garment_with_material(name: str, garment_type: str, mesh: MeshData, material: Material,
+                          layer: int | None = None) -> GarmentData:
+    """GarmentData carrying the material's parameters; layer defaults to GARMENT_LAYERS[garment_type]."""
+    return GarmentData(name=name, garment_type=garment_type, mesh=mesh,
+                       layer=GARMENT_LAYERS[garment_type] if layer is None else layer,
+                       material_preset=material.name, density=material.density, lame_mu=material.lame_mu,
+                       lame_lambda=material.lame_lambda, bending_stiffness=material.bending_stiffness,
+                       thickness=material.thickness)
+
+
+def push_out_of_body(body: GarmentBody, vertices: np.ndarray, faces: np.ndarray, inner: list[GarmentData]
+                     ) -> np.ndarray:
+    """enforce_clearance's smooth pushes, then any vertex still nearer the body than
+    MIN_CLEARANCE_M is projected out along the body normal. Returns (P, 3) float64."""
+    vertices = enforce_clearance(body, np.asarray(vertices, np.float64), faces, inner)
+    distance, closest, face, bary = body.query.nearest(vertices)
+    near = distance < MIN_CLEARANCE_M
+    vertices[near] = closest[near] + MIN_CLEARANCE_M * body.query.normal_at(face[near], bary[near])
+    return vertices
+
+
+def reskin_garment(garment: GarmentData, body: GarmentBody, vertices: np.ndarray, faces: np.ndarray
+                   ) -> GarmentData:
+    """The garment with a new rest mesh (P, 3) / (F, 3), normals recomputed and re-skinned from the
+    body; a garment labelled with a single class keeps that label."""
+    bones, weights = transfer_skin_weights(body, vertices, faces)
+    mesh = MeshData(vertices=np.asarray(vertices, np.float32), faces=np.asarray(faces, np.int64),
+                    normals=geometry.vertex_normals(vertices, faces).astype(np.float32),
+                    labels=None, class_names=list(garment.mesh.class_names),
+                    skin_bones=bones, skin_weights=weights)
+    if garment.mesh.labels is not None and len(np.unique(garment.mesh.labels)) == 1:
+        mesh.labels = np.full(len(vertices), garment.mesh.labels[0], garment.mesh.labels.dtype)
+    mesh.validate(body.skeleton.bone_count)
+    return replace(garment, mesh=mesh)

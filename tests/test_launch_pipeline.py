@@ -1,0 +1,137 @@
+"""The whole pipeline (config/graph_demo.yaml, what `cha demo` runs) on bags/demo, each node in its
+own process: pass 1 selects the keyframes and the avatar is built from them (reconstructor ->
+segmenter -> recovery), the avatar store saves it, pass 2 animates it. Each stage's output is
+checked in the recorded session, against the demo subject's ground truth where the bag has it."""
+from __future__ import annotations
+
+import os
+import subprocess
+
+import numpy as np
+import pytest
+import trimesh
+
+from tests.conftest import REPO
+
+DEMO_BAG = REPO / "bags" / "demo"
+DEMO_AVATAR = REPO / "bags" / "demo_avatar.npz"
+# Half speed, as in test_launch_demo: fewer frames dropped by the newest-only streams on 2 cores.
+RATE = 0.5
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def garment_surface(avatar, vertices: list[np.ndarray] | None = None):
+    """SurfaceQuery of the avatar's garments merged into one mesh, at their canonical positions or
+    at the given per-garment vertices (e.g. a posed frame's)."""
+    from cha_core.garments.geometry import SurfaceQuery
+
+    garments = avatar.garments
+    vertices = [garment.mesh.vertices for garment in garments] if vertices is None else vertices
+    offsets = np.cumsum([0] + [len(garment.mesh.vertices) for garment in garments[:-1]])
+    return SurfaceQuery(np.concatenate(vertices).astype(np.float64),
+                        np.concatenate([garment.mesh.faces + offset for garment, offset in zip(garments, offsets)]))
+
+
+@pytest.fixture(scope="module")
+def pipeline_run(tmp_path_factory):
+    from cha_ros.bag import BagReader
+
+    out = tmp_path_factory.mktemp("pipeline")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(os.getpid() % 200 + 20), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_demo.yaml"), "--bag", str(DEMO_BAG),
+               "--timeout", "700", "--set", f"recorder.output={out / 'session'}",
+               "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", f"avatar_store.save_dir={out / 'avatars'}",
+               "--set", f"bag_player.rate={RATE}"]
+    result = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=800)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-3000:]
+    messages: dict[str, list] = {}
+    for topic, type_name, _, raw in BagReader(out / "session").messages():
+        if topic != "/camera/image_raw":
+            messages.setdefault(topic, []).append(BagReader.deserialize(type_name, raw))
+    return out, messages, result.stdout
+
+
+def test_keyframes_and_one_canonical_mesh_around_the_clothed_body(pipeline_run):
+    from cha_core.avatar import load_avatar
+    from cha_ros.conversions import mesh_from_msg
+
+    _, messages, _ = pipeline_run
+    assert len(messages["/keyframes"][-1].images) == 5
+    # the frame selector's quick improvement of the set is absorbed by the reconstructor's settle_s
+    assert len(messages["/canonical_mesh"]) == 1
+    mesh = mesh_from_msg(messages["/canonical_mesh"][0])
+    assert trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).is_watertight and len(mesh.vertices) > 10_000
+    truth = load_avatar(DEMO_AVATAR)
+    clothed = np.concatenate([truth.body.vertices] + [g.mesh.vertices for g in truth.garments])
+    np.testing.assert_allclose(mesh.vertices.min(axis=0), clothed.min(axis=0), atol=0.03)
+    np.testing.assert_allclose(mesh.vertices.max(axis=0), clothed.max(axis=0), atol=0.03)
+
+
+def test_segmenter_finds_the_tshirt_and_pants(pipeline_run):
+    from cha_core.render import CLASS_IDS
+    from cha_ros.conversions import avatar_from_msg, mesh_from_msg
+
+    _, messages, _ = pipeline_run
+    labelled = mesh_from_msg(messages["/labelled_mesh"][-1])
+    shares = np.bincount(labelled.labels, minlength=len(labelled.class_names)) / len(labelled.labels)
+    assert shares[CLASS_IDS["upper_garment"]] > 0.15 and shares[CLASS_IDS["lower_garment"]] > 0.15
+    assert shares[CLASS_IDS["dress"]] == 0.0
+    segmented = avatar_from_msg(messages["/segmented_avatar"][-1])
+    assert [(g.garment_type, g.layer) for g in segmented.garments] == [("pants", 0), ("tshirt", 1)]
+    assert trimesh.Trimesh(segmented.body.vertices, segmented.body.faces, process=False).is_watertight
+
+
+def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(pipeline_run):
+    from cha_core.avatar import load_avatar
+    from cha_core.garments.geometry import SurfaceQuery
+    from cha_ros.conversions import avatar_from_msg
+
+    out, messages, _ = pipeline_run
+    avatar = avatar_from_msg(messages["/avatar"][-1])
+    assert avatar.avatar_id == "reconstructed-1"
+    saved = load_avatar(out / "avatars" / "reconstructed-1_v1.npz")
+    for garment, stored in zip(avatar.garments, saved.garments):
+        np.testing.assert_array_equal(garment.mesh.vertices, stored.mesh.vertices)
+    body = SurfaceQuery(avatar.body.vertices.astype(np.float64), avatar.body.faces)
+    truth = garment_surface(load_avatar(DEMO_AVATAR))
+    for garment in avatar.garments:
+        vertices = garment.mesh.vertices.astype(np.float64)
+        assert len(vertices) <= 3000
+        assert body.signed_distance(vertices).min() > 0.0, garment.name
+        # measured on bags/demo: pants 8.7 mm, T-shirt 10.3 mm mean from the true garments
+        assert np.abs(truth.nearest(vertices)[0]).mean() < 0.02, garment.name
+
+
+def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeline_run):
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from cha_core.avatar import load_avatar
+    from cha_ros.conversions import avatar_frame_vertices, avatar_from_msg, stamp_to_ns
+
+    _, messages, _ = pipeline_run
+    avatar = avatar_from_msg(messages["/avatar"][-1])
+    frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m) for m in messages["/avatar_frame"]}
+    images = len(messages["/camera/camera_info"]) // 2   # two passes
+    # newest-only: the network (~75 ms per frame for this outfit on 2 loaded cores) drops frames
+    # it cannot keep up with, and says so
+    assert len(frames) >= 15, f"only {len(frames)} animated frames of {images}"
+    if len(frames) < 0.9 * images:
+        assert any(status.level == DiagnosticStatus.WARN and "falling behind" in status.message
+                   for msg in messages["/diagnostics"] for status in msg.status if status.name.endswith("/dynamics"))
+    truth = load_avatar(DEMO_AVATAR)
+    from cha_ros.bag import BagReader
+
+    true_frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m)
+                   for m in (BagReader.deserialize(t, raw) for _, t, _, raw in BagReader(DEMO_BAG).messages(["/gt/avatar_frame"]))}
+    common = sorted(set(frames) & set(true_frames))
+    assert len(common) >= 5
+    distances = []
+    for stamp in common:
+        body, garments = frames[stamp]
+        assert body.shape == avatar.body.vertices.shape and np.isfinite(body).all()
+        assert all(np.isfinite(garment).all() for garment in garments)
+        true_surface = garment_surface(truth, true_frames[stamp][1])
+        distances.append(np.abs(true_surface.nearest(np.concatenate(garments).astype(np.float64))[0]).mean())
+    # measured 9 mm on the first frame growing to 40-70 mm: the shipped network drifts (issue #5)
+    assert np.median(distances) < 0.06, f"animated garments {np.median(distances):.3f} m from the true ones"
