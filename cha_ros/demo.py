@@ -6,7 +6,8 @@ out/avatars), pass 2 animates it with the dynamics node (garments by the dynamic
 the global optimisation, or --solver). --saved-avatar skips the building and animates the
 saved avatar bags/demo_avatar.npz instead (config/graph_saved_avatar.yaml). Writes the rerun
 recording out/demo.rrd and the session bag out/session, then prints the per-stage latency
-table. With --serve the rerun web viewer is served on 127.0.0.1 and the graph keeps running
+table and, for a bag with ground truth (bags/demo has it), how far the built avatar's garments
+are from the true ones. With --serve the rerun web viewer is served on 127.0.0.1 and the graph keeps running
 after the bag until Ctrl-C.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 from cha_core.dynamics.runtime import SOLVERS
 from cha_ros import launcher
+from cha_ros.accuracy import avatar_accuracy
 from cha_ros.latency import analyse_session
 
 REPO = Path(__file__).resolve().parent.parent
@@ -63,4 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"built avatars: {args.out / 'avatars'}")
     print()
     print(analyse_session(session).table())
+    accuracy = avatar_accuracy(session, args.bag) if not args.saved_avatar else None
+    if accuracy is not None:
+        print()
+        print(accuracy.table())
     return 0

@@ -3,8 +3,11 @@
 The recorder (log_clock: system) writes each message's wall-clock receive time. Messages
 of one frame share header.stamp (the capture stamp). The wall time at which an image was
 published is its stamp plus a session offset: 0 for live (restamped) input, and for a bag
-replay the smallest (receive time - stamp) over all images, i.e. the replay's start offset
-with the fastest image delivery taken as instantaneous. Then for each frame
+replay the smallest (receive time - stamp) over the pass's images, i.e. the replay's start offset
+with the fastest image delivery taken as instantaneous. A bag played more than once (loop,
+`passes`) repeats its stamps: a new pass starts where an image stamp goes back in time, and
+messages are matched by (pass, stamp), and only passes that produced avatar frames count (a
+pass in which the avatar was still being built animates nothing). Then for each frame
 
     hps          = arrival(/body_params)  - published(/camera/image_raw)
     dynamics     = arrival(/avatar_frame) - arrival(/body_params)
@@ -70,20 +73,30 @@ def analyse_session(bag: str | Path, live_stamps: bool = False) -> LatencyReport
     from rclpy.serialization import deserialize_message
     from cha_msgs.msg import AvatarFrame
 
-    arrivals: dict[str, dict[int, int]] = {topic: {} for topic in CHAIN}
+    arrivals: dict[str, dict[tuple[int, int], int]] = {topic: {} for topic in CHAIN}
     processing: dict[str, list[float]] = {}
     reader = BagReader(bag)
+    current_pass, last_image_stamp = 0, None
     for topic, _, log_time_ns, data in reader.messages(list(CHAIN)):
-        arrivals[topic].setdefault(header_stamp_ns(data), log_time_ns)
+        stamp = header_stamp_ns(data)
+        if topic == CHAIN[0]:
+            if last_image_stamp is not None and stamp < last_image_stamp:
+                current_pass += 1
+            last_image_stamp = stamp
+        arrivals[topic].setdefault((current_pass, stamp), log_time_ns)
         if topic == "/avatar_frame":
             frame = deserialize_message(bytes(data), AvatarFrame)
             for name, ms in zip(frame.stage_names, frame.stage_ms):
                 processing.setdefault(name, []).append(float(ms))
     images, params, frames = (arrivals[topic] for topic in CHAIN)
-    offset_ns = 0 if live_stamps else min((arrival - stamp for stamp, arrival in images.items()), default=0)
-    published = {stamp: stamp + offset_ns for stamp in images}
+    animated = {pass_index for pass_index, _ in frames}
+    images = {key: arrival for key, arrival in images.items() if key[0] in animated}
+    offsets: dict[int, int] = {}
+    for (pass_index, stamp), arrival in images.items():
+        offsets[pass_index] = min(offsets.get(pass_index, arrival - stamp), arrival - stamp)
+    published = {key: key[1] + (0 if live_stamps else offsets[key[0]]) for key in images}
 
-    def differences(later: dict[int, int], earlier: dict[int, int]) -> np.ndarray:
+    def differences(later: dict, earlier: dict) -> np.ndarray:
         common = sorted(set(later) & set(earlier))
         return np.array([(later[s] - earlier[s]) * 1e-6 for s in common])
 

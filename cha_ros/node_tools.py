@@ -43,6 +43,24 @@ def declare(node: Node, name: str, default, description: str):
     return node.declare_parameter(name, default, ParameterDescriptor(description=description)).value
 
 
+def declare_torch_threads(node: Node, default: int = 1) -> int:
+    """Declare `torch_threads` and apply it (torch.set_num_threads; 0 keeps torch's default).
+
+    One thread by default: the graph's nodes share the machine's cores, and torch's default (one
+    thread per core) in several processes at once oversubscribes them (the recovery stage's
+    T-shirt took 58 s in the demo graph with torch's default, 20 s alone with one thread, on two
+    loaded cores)."""
+    threads = declare(node, "torch_threads", default,
+                      "torch intra-op threads (0 = torch's default; 1: the graph's nodes share the cores)")
+    if threads < 0:
+        raise ValueError(f"torch_threads must be >= 0, got {threads}")
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+    return threads
+
+
 class Diagnostics:
     """Publishes a node's status on /diagnostics: at 1 Hz and at once on an error.
 

@@ -24,7 +24,7 @@ from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, Reconstructor, ma
 from cha_core.recon.surface import ExtractionConfig
 from cha_core.render import Renderer
 from cha_ros.conversions import KeyframeInputs, keyframe_inputs_from_msg, mesh_to_msg
-from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, guarded, run_node
+from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, declare_torch_threads, guarded, run_node
 
 def shipped_implicit_path(fusion: str) -> Path:
     return WEIGHTS_DIR / ("implicit.pt" if fusion == "attention" else f"implicit_{fusion}.pt")
@@ -54,6 +54,7 @@ class ReconstructorNode(Node):
                               "avatar .npz whose anny body the clothing is reconstructed around; empty: the mean body")
         if self.max_frames < 0 or self.image_size < 16:
             raise ValueError(f"need max_frames >= 0 and image_size >= 16, got {self.max_frames}, {self.image_size}")
+        declare_torch_threads(self)
         implicit_path = Path(implicit_weights) if implicit_weights else shipped_implicit_path(fusion)
         normal_path = Path(normal_weights) if normal_weights else WEIGHTS_DIR / "normal_net.pt"
         implicit = load_implicit(implicit_path)

@@ -30,7 +30,7 @@ from cha_core.cloth.segmentation import DEFAULT_WEIGHTS, Segmenter
 from cha_core.cloth.separation import SeparationConfig, keyframes_from_arrays, separate_clothing
 from cha_core.render import SEMANTIC_CLASSES, Renderer
 from cha_ros.conversions import KeyframeInputs, avatar_to_msg, keyframe_inputs_from_msg, mesh_from_msg, mesh_to_msg, stamp_to_ns
-from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, guarded, run_node
+from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, declare_torch_threads, guarded, run_node
 
 
 class SegmenterNode(Node):
@@ -60,6 +60,7 @@ class SegmenterNode(Node):
                                           "recent keyframe sets kept to pair with a late canonical mesh")
         if self.keyframe_sets_kept < 1:
             raise ValueError(f"keyframe_sets_kept must be >= 1, got {self.keyframe_sets_kept}")
+        declare_torch_threads(self)
         self.segmenter = Segmenter.load(Path(weights) if weights else DEFAULT_WEIGHTS)
         self.body_avatar = load_avatar(body_avatar) if body_avatar else make_body_avatar(None, "mean_body")
         self.keyframe_sets: OrderedDict[int, KeyframeInputs] = OrderedDict()

@@ -25,3 +25,5 @@
     # Avatar .npz whose anny body the clothing is reconstructed around (the HPS subject's
     # shape); empty = the mean anny body.
     body_avatar: ""
+    # torch intra-op threads (0 = torch's default, one per core); 1 because the graph's nodes share the cores.
+    torch_threads: 1

@@ -25,3 +25,5 @@
     min_component_faces: 20
     # Recent keyframe sets kept for pairing with a canonical mesh that arrives later.
     keyframe_sets_kept: 4
+    # torch intra-op threads (0 = torch's default, one per core); 1 because the graph's nodes share the cores.
+    torch_threads: 1

@@ -20,18 +20,6 @@ RATE = 0.5
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
-def garment_surface(avatar, vertices: list[np.ndarray] | None = None):
-    """SurfaceQuery of the avatar's garments merged into one mesh, at their canonical positions or
-    at the given per-garment vertices (e.g. a posed frame's)."""
-    from cha_core.garments.geometry import SurfaceQuery
-
-    garments = avatar.garments
-    vertices = [garment.mesh.vertices for garment in garments] if vertices is None else vertices
-    offsets = np.cumsum([0] + [len(garment.mesh.vertices) for garment in garments[:-1]])
-    return SurfaceQuery(np.concatenate(vertices).astype(np.float64),
-                        np.concatenate([garment.mesh.faces + offset for garment, offset in zip(garments, offsets)]))
-
-
 @pytest.fixture(scope="module")
 def pipeline_run(tmp_path_factory):
     from cha_ros.bag import BagReader
@@ -85,6 +73,7 @@ def test_segmenter_finds_the_tshirt_and_pants(pipeline_run):
 def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(pipeline_run):
     from cha_core.avatar import load_avatar
     from cha_core.garments.geometry import SurfaceQuery
+    from cha_ros.accuracy import avatar_accuracy
     from cha_ros.conversions import avatar_from_msg
 
     out, messages, _ = pipeline_run
@@ -94,22 +83,22 @@ def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(
     for garment, stored in zip(avatar.garments, saved.garments):
         np.testing.assert_array_equal(garment.mesh.vertices, stored.mesh.vertices)
     body = SurfaceQuery(avatar.body.vertices.astype(np.float64), avatar.body.faces)
-    truth = garment_surface(load_avatar(DEMO_AVATAR))
     for garment in avatar.garments:
-        vertices = garment.mesh.vertices.astype(np.float64)
-        assert len(vertices) <= 3000
-        assert body.signed_distance(vertices).min() > 0.0, garment.name
-        # measured on bags/demo: pants 8.7 mm, T-shirt 10.3 mm mean from the true garments
-        assert np.abs(truth.nearest(vertices)[0]).mean() < 0.02, garment.name
+        assert len(garment.mesh.vertices) <= 3000
+        assert body.signed_distance(garment.mesh.vertices.astype(np.float64)).min() > 0.0, garment.name
+    accuracy = avatar_accuracy(out / "session", DEMO_BAG)
+    # measured on bags/demo: pants 8.7 mm, T-shirt 10.3 mm mean from the true garments
+    assert set(accuracy.canonical_mm) == {"pants", "tshirt"}
+    assert all(mean < 20.0 for mean, _ in accuracy.canonical_mm.values()), accuracy.table()
 
 
 def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeline_run):
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    from cha_core.avatar import load_avatar
+    from cha_ros.accuracy import avatar_accuracy
     from cha_ros.conversions import avatar_frame_vertices, avatar_from_msg, stamp_to_ns
 
-    _, messages, _ = pipeline_run
+    out, messages, _ = pipeline_run
     avatar = avatar_from_msg(messages["/avatar"][-1])
     frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m) for m in messages["/avatar_frame"]}
     images = len(messages["/camera/camera_info"]) // 2   # two passes
@@ -119,19 +108,10 @@ def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeli
     if len(frames) < 0.9 * images:
         assert any(status.level == DiagnosticStatus.WARN and "falling behind" in status.message
                    for msg in messages["/diagnostics"] for status in msg.status if status.name.endswith("/dynamics"))
-    truth = load_avatar(DEMO_AVATAR)
-    from cha_ros.bag import BagReader
-
-    true_frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m)
-                   for m in (BagReader.deserialize(t, raw) for _, t, _, raw in BagReader(DEMO_BAG).messages(["/gt/avatar_frame"]))}
-    common = sorted(set(frames) & set(true_frames))
-    assert len(common) >= 5
-    distances = []
-    for stamp in common:
-        body, garments = frames[stamp]
+    for body, garments in frames.values():
         assert body.shape == avatar.body.vertices.shape and np.isfinite(body).all()
         assert all(np.isfinite(garment).all() for garment in garments)
-        true_surface = garment_surface(truth, true_frames[stamp][1])
-        distances.append(np.abs(true_surface.nearest(np.concatenate(garments).astype(np.float64))[0]).mean())
+    animated = [value for _, value in avatar_accuracy(out / "session", DEMO_BAG).animated_mm]
+    assert len(animated) >= 5
     # measured 9 mm on the first frame growing to 40-70 mm: the shipped network drifts (issue #5)
-    assert np.median(distances) < 0.06, f"animated garments {np.median(distances):.3f} m from the true ones"
+    assert np.median(animated) < 60.0, f"animated garments {np.median(animated):.1f} mm from the true ones"

@@ -136,7 +136,8 @@ def _synthetic_rows(garment_types: list[str], target_vertices: int, config: Reco
         if index == 0:
             variants = [(f"its<={iterations}", {"max_iterations": iterations}) for iterations in sweep]
             variants += [("max_step 10 mm", {"max_step": 0.01}), ("membrane x0.1", {"membrane_scale": 0.1}),
-                         ("smoothness x0", {"smoothness_weight": 0.0})]
+                         ("smoothness x0", {"smoothness_weight": 0.0}),
+                         ("friction 0", {"friction_stiffness": 0.0}), ("friction 1e4", {"friction_stiffness": 1e4})]
             for label, change in variants:
                 run = recover_rest_state(wrinkled, faces, body_vertices, body_faces, replace(config, **change),
                                          waistband)
