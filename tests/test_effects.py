@@ -8,8 +8,8 @@ import torch
 import trimesh
 
 from cha_core.avatar.model import GarmentData, MeshData
-from cha_core.effects import (EFFECTS, BodyMotion, EffectsConfig, PlannedStepper, analyze_garments, body_motion,
-                              plan_frame, project_out_of_body, view_fraction)
+from cha_core.effects import (EFFECTS, BodyMotion, EffectsConfig, LayerGap, PlannedStepper, analyze_garments,
+                              body_motion, layer_gap, plan_frame, project_out_of_body, view_fraction)
 from cha_core.garments.geometry import SurfaceQuery, compact
 from cha_core.physics import SolverConfig
 from cha_core.physics.scenes import sphere_body
@@ -72,6 +72,53 @@ def test_overlapping_layers_get_separation_and_disjoint_layers_do_not():
     assert disjoint.garments["tshirt"].separation_from == ()
     assert any("no overlap with pants" in r for r in disjoint.garments["tshirt"].reasons)
 
+
+def test_separation_between_canonically_apart_layers_follows_the_posed_gap():
+    pants = shell("pants", 0.006, (-1.0, 0.02))
+    high_top = shell("tshirt", 0.03, (0.06, 1.0), layer=1)
+
+    def separation(closest_m, reach_m, garments=(high_top, pants)):
+        garment = plan(list(garments), layer_gaps={("tshirt", "pants"): LayerGap("tshirt", "pants", closest_m, reach_m)}
+                       ).garments["tshirt"]
+        return garment.separation_from, next(r for r in garment.reasons if r.startswith("separation with pants"))
+
+    kept, reason = separation(0.05, 0.005)
+    assert kept == () and "posed: closest 50.0 mm >= 30 mm + 5.0 mm reach" in reason
+    kept, reason = separation(float("inf"), 0.005)
+    assert kept == () and "no vertex nearer to it than to the body" in reason
+    kept, reason = separation(0.032, 0.004)                      # beyond 30 mm, but within the frame's reach
+    assert kept == ("pants",) and "close when posed (posed: closest 32.0 mm < 30 mm + 4.0 mm" in reason
+    kept, reason = separation(0.5, 0.0, (shell("tshirt", 0.03, (-0.04, 1.0), layer=1), pants))
+    assert kept == ("pants",) and "in the canonical pose" in reason   # a canonical overlap always keeps it
+
+
+def test_layer_gap_is_the_distance_of_the_vertices_the_joint_solver_would_keep():
+    pants = shell("pants", 0.006, (-1.0, 0.02))
+    body = SurfaceQuery(*BODY)
+    points = {g.name: g.mesh.vertices.astype(np.float64) for g in (pants,)}
+    over = layer_gap("tshirt", shell("tshirt", 0.03, (-0.04, 1.0)).mesh.vertices, "pants", points["pants"],
+                     pants.mesh.faces, body, 0.01)
+    assert abs(over.closest_m - 0.024) < 0.004 and over.reach_m == 0.01
+    apart = layer_gap("tshirt", shell("tshirt", 0.03, (0.06, 1.0)).mesh.vertices, "pants", points["pants"],
+                      pants.mesh.faces, body, 0.0)
+    assert apart.closest_m == float("inf")                        # its vertices are all nearer to the body
+    with pytest.raises(ValueError, match="reach_m"):
+        layer_gap("tshirt", points["pants"], "pants", points["pants"], pants.mesh.faces, body, -1.0)
+
+
+def test_dropping_separation_between_apart_layers_costs_nothing():
+    # the top hangs 4 cm above the pants: apart, so forcing separation on must give the same frames bit for bit
+    pants = shell("pants", 0.012, (-1.0, 0.0), subdivisions=2)
+    top = shell("tshirt", 0.03, (0.04, 1.0), layer=1, subdivisions=2)
+    config = EffectsConfig(tight_fit_m=0.0).with_force(inertia=True)
+    planned = run_stepper([top, pants], config, 2, body_shift=(0.01, 0.0, 0.0))
+    forced = run_stepper([top, pants], config.with_force(separation=True), 2, body_shift=(0.01, 0.0, 0.0))
+    for (dropped, _), (kept, _) in zip(planned, forced):
+        assert dropped.plan.garments["tshirt"].separation_from == ()
+        assert any("posed: " in r for r in dropped.plan.garments["tshirt"].reasons)
+        assert kept.plan.garments["tshirt"].separation_from == ("pants",)
+        for name in ("pants", "tshirt"):
+            assert np.array_equal(dropped.positions[name], kept.positions[name])
 
 def test_tight_garment_is_carried_only_while_the_simulation_agrees_with_the_cheap_path():
     garments = [shell("leggings", 0.006), shell("coat", 0.04, layer=1)]

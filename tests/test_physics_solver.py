@@ -10,6 +10,7 @@ from cha_core.garments import MATERIAL_PRESETS
 from cha_core.metrics import collision_rate_gaps, frame_energy, max_penetration_depth
 from cha_core.physics import ClothParameters, ClothSolver, ClothState, ClothTopology, SolverConfig
 from cha_core.physics.scenes import grid_cloth, sphere_body
+from cha_core.physics.solver import _factorise, _GarmentSystem, positive_definite_factor
 
 FAR_BODY = sphere_body(0.05, centre=(0.0, 10.0, 0.0), subdivisions=1)
 
@@ -86,6 +87,52 @@ def test_bad_config_and_inputs_are_rejected():
     solver = ClothSolver(topology, MATERIAL_PRESETS["cotton"])
     with pytest.raises(ValueError, match="shape"):
         solver.step(ClothState.at_rest(vertices[:4]), *FAR_BODY, 0.1)
+
+
+def compressed_sheet_problem(linear_solver: str, dt: float = 1 / 30):
+    """A 7×7 sheet squeezed to 60 % in-plane (StVK's exact Hessian is indefinite there)."""
+    vertices, faces = grid_cloth(6, 0.3, height=1.0)
+    solver = ClothSolver(ClothTopology.from_mesh(vertices, faces), MATERIAL_PRESETS["cotton"],
+                         SolverConfig(linear_solver=linear_solver))
+    squeezed = vertices * np.array([0.6, 1.0, 0.6]) + np.random.default_rng(0).normal(0.0, 1e-3, vertices.shape)
+    problem, start, _ = solver.prepare(ClothState.at_rest(squeezed), *FAR_BODY, dt)
+    return solver, problem, start
+
+
+def test_cholmod_and_superlu_agree_on_definiteness_and_the_newton_step(capfd):
+    solver, problem, start = compressed_sheet_problem("cholmod")
+    exact, projected = (solver.newton_matrix(start, problem, exact) for exact in (True, False))
+    assert np.linalg.eigvalsh(exact.toarray()).min() < -100.0  # indefinite: both must refuse it
+    assert positive_definite_factor(exact, "cholmod") is None
+    assert positive_definite_factor(exact, "superlu") is None
+    _, gradient = solver.energy_and_gradient(start, problem)
+    rhs = gradient[0].double().reshape(-1).numpy()
+    steps = [positive_definite_factor(projected, backend).solve(rhs) for backend in ("cholmod", "superlu")]
+    assert np.linalg.norm(projected @ steps[0] - rhs) <= 1e-10 * np.linalg.norm(rhs)
+    assert np.allclose(steps[0], steps[1], rtol=0.0, atol=1e-12 * np.abs(steps[1]).max())
+    assert "CHOLMOD" not in capfd.readouterr().out  # the expected not-positive-definite warning is captured
+
+
+def test_cholmod_and_superlu_solves_take_the_same_path():
+    results = {}
+    for backend in ("cholmod", "superlu"):
+        state, history, _, _ = drape(SolverConfig(tolerance=1e-6, linear_solver=backend), frames=3, cells=6)
+        results[backend] = state, [(s.iterations, s.factorisations, s.projected_factorisations) for s in history]
+    (cholmod, cholmod_counts), (superlu, superlu_counts) = results["cholmod"], results["superlu"]
+    assert cholmod_counts == superlu_counts
+    assert sum(projected for _, _, projected in cholmod_counts) < sum(all_ for _, all_, _ in cholmod_counts)
+    assert float((cholmod.x_current - superlu.x_current).abs().max()) < 1e-9
+
+
+def test_an_indefinite_exact_matrix_falls_back_to_the_projected_one():
+    solver, problem, start = compressed_sheet_problem("cholmod")
+    system = _GarmentSystem(solver, problem)
+    factor, exact = _factorise(system, start, True, "cholmod")
+    assert not exact and system.factorisations == [2, 1]
+    state, stats = solver.step(ClothState(start[0], start[0]), *FAR_BODY, 1 / 30)
+    assert stats.converged and stats.projected_factorisations >= 1
+    with pytest.raises(ValueError, match="linear_solver"):
+        SolverConfig(linear_solver="cg").validate()
 
 
 ANNY_CACHE = os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))

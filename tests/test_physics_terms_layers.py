@@ -10,7 +10,7 @@ from cha_core.garments.geometry import SurfaceQuery, compact
 from cha_core.metrics import max_penetration_depth
 from cha_core.physics import (ClothParameters, ClothSolver, ClothState, ClothTopology, SolverConfig, StepProblem,
                               gravity_energy, incremental_potential, strain_energy)
-from cha_core.physics.layered import LayeredClothSolver
+from cha_core.physics.layered import LayeredClothSolver, LayerPair, coupled_groups
 from cha_core.physics.scenes import grid_cloth, sphere_body
 from cha_core.physics.terms import TERM_NAMES, EnergyTerms
 
@@ -128,6 +128,25 @@ def test_joint_solve_without_pairs_is_the_separate_solves():
     for name in alone:
         assert float((states[name].x_current - alone[name].x_current).abs().max()) < 2e-4
 
+
+def test_a_pair_that_keeps_no_vertices_is_solved_exactly_like_separate_garments():
+    inner, outer, faces, solvers = sheets()
+    outer = outer + np.array([0.0, 0.05, 0.0])                 # 5 cm above: beyond the 3 cm overlap distance
+    layered = LayeredClothSolver(solvers, [("outer", "inner")])
+    separate = {name: ClothSolver(ClothTopology.from_mesh(v, faces), MATERIAL_PRESETS[m], SolverConfig(tolerance=1e-2))
+                for name, v, m in (("inner", inner, "cotton"), ("outer", outer - [0.0, 0.05, 0.0], "denim"))}
+    states = {"inner": ClothState.at_rest(inner), "outer": ClothState.at_rest(outer)}
+    alone = dict(states)
+    for _ in range(2):
+        states, stats = layered.step(states, *SPHERE, 1 / 30)
+        solved = {name: separate[name].step(alone[name], *SPHERE, 1 / 30) for name in alone}
+        alone = {name: state for name, (state, _) in solved.items()}
+        assert stats.kept_vertices == {("outer", "inner"): 0} and stats.converged
+        assert stats.iterations == sum(step_stats.iterations for _, step_stats in solved.values())
+    for name in alone:
+        assert torch.equal(states[name].x_current, alone[name].x_current)
+    groups = coupled_groups(["inner", "outer", "skirt"], [LayerPair("skirt", "inner")])
+    assert groups == [("inner", "skirt"), ("outer",)]
 
 def test_layer_pairs_are_validated():
     _, _, _, solvers = sheets()

@@ -44,6 +44,21 @@ class LayerOverlap:
 
 
 @dataclass(frozen=True)
+class LayerGap:
+    """How far `outer` is from `inner` in the current (posed) state.
+
+    closest_m: smallest distance to the inner surface over the outer vertices that are nearer to
+    it than to the body (inf when there are none), m; reach_m: how much the two garments can
+    close in the coming frame, m (twice the frame time × the fastest of the two garments and
+    the body)."""
+
+    outer: str
+    inner: str
+    closest_m: float
+    reach_m: float
+
+
+@dataclass(frozen=True)
 class AvatarAnalysis:
     """Static analysis of one avatar: fits by garment name, overlaps of every ordered
     (outer, inner) pair, and the simulation order (inner layers first)."""
@@ -75,6 +90,20 @@ def layer_overlap(outer: GarmentData, inner: GarmentData, body: SurfaceQuery, ov
     heights = points[over, 1]
     return LayerOverlap(outer.name, inner.name, float(over.mean()), float(heights.max() - heights.min()),
                         float(to_inner[over].min()))
+
+
+def layer_gap(outer: str, outer_points: np.ndarray, inner: str, inner_points: np.ndarray, inner_faces: np.ndarray,
+              body: SurfaceQuery, reach_m: float) -> LayerGap:
+    """LayerGap of outer_points (V, 3) over the inner garment (inner_points (W, 3), inner_faces) at
+    the body `body`, with the given reach (m). The vertices counted are those the joint solver
+    would keep outside the inner garment (cha_core.physics.layered) if they were close enough."""
+    if not reach_m >= 0:
+        raise ValueError(f"reach_m must be >= 0, got {reach_m}")
+    points = np.asarray(outer_points, np.float64)
+    to_inner = np.abs(SurfaceQuery(np.asarray(inner_points, np.float64), inner_faces).signed_distance(points))
+    nearer_inner = to_inner < np.abs(body.signed_distance(points))
+    closest = float(to_inner[nearer_inner].min()) if nearer_inner.any() else float("inf")
+    return LayerGap(outer, inner, closest, float(reach_m))
 
 
 def analyze_garments(body_vertices: np.ndarray, body_faces: np.ndarray, garments: list[GarmentData],

@@ -40,7 +40,9 @@ class EffectsConfig:
     revalidate_frames: a garment carried cheaply is simulated again after this many frames to
         measure the deviation anew (so the cheap path never runs on a stale measurement).
     overlap_distance_m: an outer-garment vertex overlaps an inner garment when the inner
-        surface lies between it and the body and is closer than this (m).
+        surface lies between it and the body and is closer than this (m); layers apart in the
+        canonical pose keep separation while, posed, they come closer than this + the frame's
+        reach (cha_core.effects.planner, rule 4).
     still_speed_mps: body (and garment) vertex speed below which the body counts as still (m/s).
     view_margin_px: a garment counts as in view when a vertex projects inside the image
         grown by this margin (pixels).

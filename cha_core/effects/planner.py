@@ -15,8 +15,12 @@ Rules, in order of precedence for each garment (each can be forced in EffectsCon
 3. inertia: when the body and the garment are still (max vertex speeds < still_speed_mps) the
    garment gets a static update: it moves with the body's skinning delta and is projected out
    of the body, velocity zeroed, no solve ('static_update').
-4. separation: a simulated outer garment is kept outside the inner garments it overlaps
-   in the canonical pose (AvatarAnalysis.overlaps).
+4. separation: a simulated outer garment is kept outside an inner garment it overlaps in the
+   canonical pose (AvatarAnalysis.overlaps), or, where the posed state is measured (layer_gaps,
+   from PlannedStepper every frame), one that comes closer than overlap_distance_m + the reach
+   of this frame. Dropping it is exact only where the joint solve would keep no vertex: garments
+   apart by more than overlap_distance_m at the frame's start are solved independently by
+   cha_core.physics.layered either way, so the dropped term costs nothing there.
 
 Simulated garments always get the full solver budget. A slow-motion rule (fewer iterations, a
 looser tolerance) was measured and dropped: on the bench's slow walk 4x the tolerance removed
@@ -32,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cha_core.effects.analysis import AvatarAnalysis, BodyMotion, view_fraction
+from cha_core.effects.analysis import AvatarAnalysis, BodyMotion, LayerGap, LayerOverlap, view_fraction
 from cha_core.effects.config import EffectsConfig
 from cha_core.render.camera import Camera
 
@@ -103,7 +107,8 @@ def _decide(config: EffectsConfig, effect: str, auto_keep: bool, auto_reason: st
 def plan_frame(analysis: AvatarAnalysis, config: EffectsConfig, motion: BodyMotion | None,
                max_iterations: int, tolerance: float, garment_speeds: dict[str, float] | None = None,
                garment_points: dict[str, np.ndarray] | None = None, camera: Camera | None = None,
-               drape_deviation: dict[str, float] | None = None) -> FramePlan:
+               drape_deviation: dict[str, float] | None = None,
+               layer_gaps: dict[tuple[str, str], LayerGap] | None = None) -> FramePlan:
     """Decide the effects of one frame.
 
     Args:
@@ -118,6 +123,8 @@ def plan_frame(analysis: AvatarAnalysis, config: EffectsConfig, motion: BodyMoti
         drape_deviation: {name: m} largest vertex distance between the garment's last simulated
             step and the cheap path from the same state (PlannedStepper measures it; a garment
             missing here has no measurement and a tight one is simulated to get one).
+        layer_gaps: {(outer, inner): LayerGap} of the current garment states (PlannedStepper
+            measures them); a pair missing here is judged by its canonical overlap alone.
     Returns:
         FramePlan with one GarmentPlan per garment in analysis.order.
     """
@@ -125,6 +132,7 @@ def plan_frame(analysis: AvatarAnalysis, config: EffectsConfig, motion: BodyMoti
         raise ValueError("max_iterations must be >= 1 and tolerance > 0")
     garment_speeds = garment_speeds or {}
     drape_deviation = drape_deviation or {}
+    layer_gaps = layer_gaps or {}
     frame_reasons = []
     if motion is None:
         frame_reasons.append("body motion unknown (fewer than two body frames): treated as moving")
@@ -185,11 +193,8 @@ def plan_frame(analysis: AvatarAnalysis, config: EffectsConfig, motion: BodyMoti
         for overlap in analysis.overlaps:
             if overlap.outer != name:
                 continue
-            keep, reason = _decide(
-                config, "separation", overlap.overlaps,
-                f"overlaps {overlap.inner} over {100 * overlap.extent_m:.1f} cm "
-                f"({100 * overlap.vertex_fraction:.0f}% of vertices)" if overlap.overlaps else
-                f"no overlap with {overlap.inner}")
+            keep, reason = _decide(config, "separation",
+                                   *_separation_needed(config, overlap, layer_gaps.get((overlap.outer, overlap.inner))))
             reasons.append(f"separation with {overlap.inner} {'on' if keep else 'off'}: {reason}")
             if keep:
                 separation.append(overlap.inner)
@@ -211,3 +216,21 @@ def _dynamics_needed(config: EffectsConfig, max_ease_m: float, deviation_m: floa
     measured = (f"the last simulated step left the cheap path by {1e3 * deviation_m:.2f} mm "
                 f"({'<' if deviation_m < config.drape_tolerance_m else '>='} {1e3 * config.drape_tolerance_m:g} mm)")
     return deviation_m >= config.drape_tolerance_m, f"{tight}, {measured}"
+
+
+def _separation_needed(config: EffectsConfig, overlap: LayerOverlap, gap: LayerGap | None) -> tuple[bool, str]:
+    """(keep separation?, why) for an outer garment over an inner one."""
+    if overlap.overlaps:
+        return True, (f"overlaps {overlap.inner} over {100 * overlap.extent_m:.1f} cm "
+                      f"({100 * overlap.vertex_fraction:.0f}% of vertices) in the canonical pose")
+    if gap is None:
+        return False, f"no overlap with {overlap.inner} in the canonical pose (posed state not measured)"
+    limit = config.overlap_distance_m + gap.reach_m
+    if not np.isfinite(gap.closest_m):
+        posed = "posed: no vertex nearer to it than to the body"
+    else:
+        posed = (f"posed: closest {1e3 * gap.closest_m:.1f} mm {'<' if gap.closest_m < limit else '>='} "
+                 f"{1e3 * config.overlap_distance_m:.0f} mm + {1e3 * gap.reach_m:.1f} mm reach this frame")
+    if gap.closest_m < limit:
+        return True, f"apart from {overlap.inner} in the canonical pose, but close when posed ({posed})"
+    return False, f"no overlap with {overlap.inner} (canonical pose; {posed})"

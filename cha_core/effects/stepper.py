@@ -13,7 +13,9 @@ distance; its cost is in the garment's ms); a tight
 garment within EffectsConfig.drape_tolerance_m is carried cheaply for at most
 revalidate_frames frames, then simulated once more to measure again.
 
-Separation: simulated garments joined by separation pairs (an outer garment and the inner
+Separation: the planner's posed check (layer_gaps, every frame) measures how close each outer
+garment that does not overlap its inner one in the canonical pose comes to it. Simulated
+garments joined by separation pairs (an outer garment and the inner
 garments it is kept outside of, both simulated) are solved jointly with two-way coupling
 (cha_core.physics.layered.LayeredClothSolver: one Newton solve of the joint potential with the
 separation term, Eq. 20). An inner garment on a cheap path is kinematic this frame, so it is
@@ -30,12 +32,12 @@ import numpy as np
 import torch
 
 from cha_core.avatar.model import GarmentData
-from cha_core.effects.analysis import AvatarAnalysis, body_motion, max_vertex_speed
+from cha_core.effects.analysis import AvatarAnalysis, LayerGap, body_motion, layer_gap, max_vertex_speed
 from cha_core.effects.cheap import project_out_of_body
 from cha_core.effects.config import EffectsConfig
 from cha_core.effects.planner import FramePlan, plan_frame
 from cha_core.garments.geometry import SurfaceQuery
-from cha_core.physics.layered import LayeredClothSolver, LayerPair
+from cha_core.physics.layered import LayeredClothSolver, LayerPair, coupled_groups
 from cha_core.physics.scenes import merge_meshes
 from cha_core.physics.solver import ClothSolver, ClothState, SolverConfig, StepStats
 from cha_core.physics.topology import ClothTopology
@@ -45,9 +47,9 @@ from cha_core.render.camera import Camera
 @dataclass
 class FrameResult:
     """One planned frame: garment positions (V, 3) float64 by name, the plan, per-garment
-    wall time (ms) and solver stats of the simulated garments (garments solved jointly share
-    the joint solve's iterations, residual, convergence and time; their gradient_norm and
-    energy are NaN, the joint potential is not split by garment)."""
+    wall time (ms) and solver stats of the simulated garments (garments planned with separation
+    share the LayeredClothSolver step's totals: iterations, worst residual, convergence and time;
+    their gradient_norm and energy are NaN, the joint potential is not split by garment)."""
 
     positions: dict[str, np.ndarray]
     plan: FramePlan
@@ -123,7 +125,19 @@ class PlannedStepper:
         config = config or self.config
         return plan_frame(self.analysis, config, motion, self.solver_config.max_iterations,
                           self.solver_config.tolerance, speeds, skinned_next, camera,
-                          self.drape_deviation(config.revalidate_frames))
+                          self.drape_deviation(config.revalidate_frames),
+                          self.layer_gaps(body_next, speeds, motion.max_speed if motion else float("inf")))
+
+    def layer_gaps(self, body_next: np.ndarray, speeds: dict[str, float], body_speed: float
+                   ) -> dict[tuple[str, str], LayerGap]:
+        """LayerGap of every layered pair at the current states against the body at t + dt; the
+        reach is 2 Δt × the largest of the two garments' and the body's max vertex speeds (m/s)."""
+        body = SurfaceQuery(np.asarray(body_next, np.float64), self.body_faces)
+        positions = {name: state.x_current.double().numpy() for name, state in self.states.items()}
+        return {(o.outer, o.inner): layer_gap(o.outer, positions[o.outer], o.inner, positions[o.inner],
+                                              self.garments[o.inner].mesh.faces, body,
+                                              2.0 * self.dt * max(speeds[o.outer], speeds[o.inner], body_speed))
+                for o in self.analysis.overlaps if not o.overlaps}
 
     def drape_deviation(self, revalidate_frames: int) -> dict[str, float]:
         """{name: m} the measured deviation of each garment's last simulated step from the cheap
@@ -247,16 +261,5 @@ def _layer_groups(plan: FramePlan, simulated: list[str]) -> list[tuple[tuple[str
     components, in plan order), each with its pairs; a garment without such pairs is alone."""
     pairs = [LayerPair(name, inner) for name in simulated for inner in plan.garments[name].separation_from
              if inner in simulated]
-    group_of = {name: {name} for name in simulated}
-    for pair in pairs:
-        merged = group_of[pair.outer] | group_of[pair.inner]
-        for name in merged:
-            group_of[name] = merged
-    groups, seen = [], set()
-    for name in simulated:
-        if name in seen:
-            continue
-        members = tuple(member for member in simulated if member in group_of[name])
-        seen.update(members)
-        groups.append((members, tuple(pair for pair in pairs if pair.outer in members)))
-    return groups
+    return [(members, tuple(pair for pair in pairs if pair.outer in members))
+            for members in coupled_groups(simulated, pairs)]

@@ -13,7 +13,13 @@ result is the exact joint minimiser: the inner garment feels the outer one press
 Which outer vertices are kept outside an inner garment is decided once per frame at the start
 positions: those closer to the inner surface than overlap_distance_m and closer to it than to
 the body (as in cha_core.effects.analysis.layer_overlap); their inner faces and barycentrics are
-found at the start of the frame and re-found with every contact round.
+found at the start of the frame and re-found with every contact round. Only garments linked by a
+pair that keeps vertices this frame are solved jointly; the others are independent and each is
+solved by its own ClothSolver.step, so a pair of garments that are apart gets exactly the answer
+of separate solves. One shared Newton solve of independent garments takes another path (one
+line search, one definiteness test, one refactorisation schedule and contact rounds for all),
+and on a buckling garment with several local minima it lands in another one: 14.8 mm on the
+effects bench's two_layers_apart scene (docs/physics.md).
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ import torch
 from scipy import sparse
 
 from cha_core.garments.geometry import SurfaceQuery
+from cha_core.physics.checks import check_finite
 from cha_core.physics.separation import DEFAULT_LAYER_MARGIN_M, LayerTerm, inner_correspondence
 from cha_core.physics.smoothness import safe_unit
 from cha_core.physics.solver import ClothSolver, ClothState, newton_minimise
@@ -61,9 +68,10 @@ class LayeredClothSolver:
     """Joint time integrator of several garments with two-way separation.
 
     Args:
-        solvers: {name: ClothSolver} one per garment. The first garment's config sets the
-            tolerance, iterations and contact rounds of the joint solve; separation counts only
-            while its config.terms.separation is on. All solvers must share one dtype.
+        solvers: {name: ClothSolver} one per garment. The first garment's config (in solver order,
+            inner layers first) sets the tolerance, iterations and contact rounds of a joint solve
+            and whether separation counts (config.terms.separation); a garment solved alone uses
+            its own config. All solvers must share one dtype.
         pairs: the layer pairs (LayerPair or (outer, inner) tuples).
         margin: separation margin, m; stiffness: separation stiffness, J/m³.
         overlap_distance_m: outer vertices closer than this to the inner surface are kept outside.
@@ -102,40 +110,76 @@ class LayeredClothSolver:
              dt: float) -> tuple[dict[str, ClothState], LayeredStats]:
         """Advance every garment one frame against the body at t + dt (shapes as ClothSolver.step).
 
-        Returns the new states by name and LayeredStats.
+        Garments are solved jointly only where a layer pair keeps outer vertices this frame: the
+        joint potential of garments with no active pair between them is a sum of independent
+        potentials, so each such group (a garment alone: its own ClothSolver.step) is minimised on
+        its own, exactly as a run without separation does (a shared Newton solve would change
+        each garment's path and, on non-convex potentials, its answer: see the module docstring).
+        Returns the new states by name and LayeredStats (summed iterations, the worst residual
+        and convergence, total time).
         """
         started = time.perf_counter()
         if set(states) != set(self.solvers):
             raise ValueError(f"states for {sorted(states)} differ from the garments {sorted(self.solvers)}")
-        prepared = [self.solvers[name].prepare(states[name], body_vertices_next, body_faces, dt)
-                    for name in self.order]
-        problems = [problem for problem, _, _ in prepared]
-        x = torch.cat([start for _, start, _ in prepared], dim=1)
+        for name in self.order:
+            check_finite(f"{name} state.x_current", states[name].x_current)
+            check_finite(f"{name} state.x_previous", states[name].x_previous)
+        check_finite("body_vertices_next", np.asarray(body_vertices_next, np.float64))
         body = SurfaceQuery(np.asarray(body_vertices_next, np.float64), np.asarray(body_faces, np.int64))
         start = {name: states[name].x_current.double().numpy() for name in self.order}
         separation = self.config.terms.separation
         kept = {pair: self.kept_vertices(pair, start, body) for pair in self.pairs} if separation else {}
-        system = _JointSystem(self, problems, kept)
+        new_states: dict[str, ClothState] = {}
+        totals = dict(iterations=0, rounds=0, converged=True, residual=0.0, failures=0)
+        deepest: dict[str, float] = {}
+        for group in coupled_groups(self.order, [pair for pair, vertices in kept.items() if len(vertices)]):
+            if len(group) == 1:
+                name = group[0]
+                new_states[name], stats = self.solvers[name].step(states[name], body_vertices_next, body_faces, dt)
+                part = dict(iterations=stats.iterations, rounds=stats.contact_rounds, converged=stats.converged,
+                            residual=stats.residual, failures=stats.line_search_failures)
+                deepest[name] = stats.min_signed_distance
+            else:
+                group_kept = {pair: vertices for pair, vertices in kept.items() if pair.outer in group}
+                part = self._joint_step(group, group_kept, states, body_vertices_next, body_faces, dt,
+                                        new_states, deepest)
+            totals = dict(iterations=totals["iterations"] + part["iterations"],
+                          rounds=max(totals["rounds"], part["rounds"]),
+                          converged=totals["converged"] and part["converged"],
+                          residual=max(totals["residual"], part["residual"]),
+                          failures=totals["failures"] + part["failures"])
+        parts = {name: new_states[name].x_current for name in self.order}
+        distance = self._min_layer_distance(parts, kept)
+        return {name: new_states[name] for name in self.order}, LayeredStats(
+            totals["iterations"], totals["rounds"], totals["converged"], totals["residual"], distance,
+            {(pair.outer, pair.inner): len(v) for pair, v in kept.items()}, 1e3 * (time.perf_counter() - started),
+            totals["failures"], {name: deepest[name] for name in self.order})
+
+    def _joint_step(self, group: tuple[str, ...], kept: dict[LayerPair, np.ndarray], states: dict[str, ClothState],
+                    body_vertices_next: np.ndarray, body_faces: np.ndarray, dt: float,
+                    new_states: dict[str, ClothState], deepest: dict[str, float]) -> dict:
+        """One Newton solve of the joint potential of `group` (solver order) with the kept pairs;
+        writes the group's new states and deepest body distances, returns its totals."""
+        prepared = [self.solvers[name].prepare(states[name], body_vertices_next, body_faces, dt) for name in group]
+        problems = [problem for problem, _, _ in prepared]
+        x = torch.cat([start for _, start, _ in prepared], dim=1)
+        system = _JointSystem(self, group, problems, kept)
 
         def minimise(x_start: torch.Tensor, tolerance: float):
             system.correspond(x_start)
             return newton_minimise(system, x_start, tolerance, self.config)
 
-        driver = self.solvers[self.order[0]]
+        driver = self.solvers[group[0]]
         x, iterations, converged, failures, rounds, contacts = driver.contact_rounds(
             minimise, x, problems, body_vertices_next, body_faces, [contact for _, _, contact in prepared])
         _, gradient = system.energy_and_gradient(x)
         residual = system.residual(gradient)
-        parts = dict(zip(self.order, torch.split(x[0].detach(), system.counts)))
-        new_states = {name: ClothState(parts[name].clone(), problem.x_current[0].detach(), contact.face)
-                      for name, problem, contact in zip(self.order, problems, contacts)}
-        distance = self._min_layer_distance(parts, kept)
-        return new_states, LayeredStats(iterations, rounds, converged and residual <= self.config.tolerance,
-                                        residual, distance,
-                                        {(pair.outer, pair.inner): len(v) for pair, v in kept.items()},
-                                        1e3 * (time.perf_counter() - started), failures,
-                                        {name: float(contact.signed_distance.min())
-                                         for name, contact in zip(self.order, contacts)})
+        parts = dict(zip(group, torch.split(x[0].detach(), system.counts)))
+        for name, problem, contact in zip(group, problems, contacts):
+            new_states[name] = ClothState(parts[name].clone(), problem.x_current[0].detach(), contact.face)
+            deepest[name] = float(contact.signed_distance.min())
+        return dict(iterations=iterations, rounds=rounds, converged=converged and residual <= self.config.tolerance,
+                    residual=residual, failures=failures)
 
     def _min_layer_distance(self, positions: dict[str, torch.Tensor], kept: dict[LayerPair, np.ndarray]) -> float:
         distances = [np.inf]
@@ -147,15 +191,16 @@ class LayeredClothSolver:
 
 
 class _JointSystem:
-    """All garments' problems plus the separation pairs as one system for newton_minimise;
-    x (1, ΣV, 3) holds the garments in solver order."""
+    """Some garments' problems plus their separation pairs as one system for newton_minimise;
+    x (1, ΣV, 3) holds the garments `names` in that (solver) order."""
 
-    def __init__(self, layered: LayeredClothSolver, problems: list, kept: dict[LayerPair, np.ndarray]) -> None:
+    def __init__(self, layered: LayeredClothSolver, names: tuple[str, ...], problems: list,
+                 kept: dict[LayerPair, np.ndarray]) -> None:
         self.layered, self.problems = layered, problems
-        self.solvers = [layered.solvers[name] for name in layered.order]
+        self.solvers = [layered.solvers[name] for name in names]
         self.counts = [problem.x_current.shape[1] for problem in problems]
-        self.offsets = dict(zip(layered.order, np.cumsum([0] + self.counts[:-1])))
-        self.index = {name: i for i, name in enumerate(layered.order)}
+        self.offsets = dict(zip(names, np.cumsum([0] + self.counts[:-1])))
+        self.index = {name: i for i, name in enumerate(names)}
         self.kept = {pair: torch.as_tensor(v, dtype=torch.int64) for pair, v in kept.items() if len(v)}
         self.terms: dict[LayerPair, LayerTerm] = {}
         self.factorisations = [0, 0]
@@ -212,6 +257,23 @@ class _JointSystem:
         rows, cols, values = (np.concatenate(part) for part in zip(*entries))
         coupling = sparse.csc_matrix((values, (rows, cols)), shape=blocks.shape)
         return (blocks + coupling).tocsc()
+
+
+def coupled_groups(order: list[str], pairs: list[LayerPair]) -> list[tuple[str, ...]]:
+    """Garments connected through the given pairs (connected components), each in `order`,
+    groups ordered by their first garment; a garment in no pair is a group of its own."""
+    group_of = {name: {name} for name in order}
+    for pair in pairs:
+        merged = group_of[pair.outer] | group_of[pair.inner]
+        for name in merged:
+            group_of[name] = merged
+    groups, seen = [], set()
+    for name in order:
+        if name not in seen:
+            members = tuple(member for member in order if member in group_of[name])
+            seen.update(members)
+            groups.append(members)
+    return groups
 
 
 def _inner_first(names: list[str], pairs: list[LayerPair]) -> list[str]:

@@ -14,10 +14,13 @@ T-shirt on the body, whose vertices lie up to 0.8 m from the origin): use float3
 tolerances above that floor. Methods:
 - "newton": Newton with a backtracking Armijo line search. The Newton matrix is M/Δt² plus the
   exact StVK blocks, Gauss–Newton bending blocks and exact collision blocks, assembled into a
-  fixed sparse pattern (one scatter per assembly) and factorised by SuperLU in float64 with
-  symmetric (diagonal) pivoting, so the signs of U's diagonal are the matrix's inertia. When
-  that shows the matrix indefinite (compressed triangles), or its direction fails the line
-  search, the step falls back to projected Newton (∂P/∂F eigenvalues clamped to ≥ 0: SPD).
+  fixed sparse pattern (one scatter per assembly) and factorised in float64 by sparse Cholesky
+  (CHOLMOD through `cholespy`; linear_solver="superlu" or a missing cholespy uses SuperLU
+  with symmetric, diagonal pivoting instead, whose U diagonal gives the matrix's inertia).
+  When the factorisation shows the matrix indefinite (compressed triangles: Cholesky fails, or
+  a SuperLU pivot is ≤ 0), or its direction fails the line search, the step falls back to
+  projected Newton (∂P/∂F eigenvalues clamped to ≥ 0: SPD). Cholesky scales much better than
+  SuperLU's LU (less fill; see docs/physics.md).
   Projecting every step (hessian="projected") converges only linearly on buckling cloth: the
   clamped model is much stiffer than the true one (on a walking T-shirt 2–4× more iterations).
   A factorisation is reused while each step shrinks the residual below refactor_ratio × the
@@ -35,8 +38,13 @@ for speed); the sparse linear solve and the line-search energy comparisons alway
 """
 from __future__ import annotations
 
+import ctypes
+import os
+import sys
+import tempfile
 import time
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -58,6 +66,12 @@ from cha_core.physics.topology import ClothTopology
 METHODS = ("newton", "lbfgs")
 CORRESPONDENCES = ("nearest", "previous")
 HESSIANS = ("exact_if_definite", "projected")
+LINEAR_SOLVERS = ("auto", "cholmod", "superlu")
+
+try:
+    import cholespy
+except ImportError:  # SuperLU (scipy) still solves every system, only slower on large garments
+    cholespy = None
 
 
 @dataclass(frozen=True)
@@ -78,6 +92,9 @@ class SolverConfig:
     hessian: "exact_if_definite" (exact membrane blocks while the assembled matrix is positive
         definite, projected otherwise) or "projected" (always PSD-projected); see module docstring.
     terms: which terms of the potential are on (EnergyTerms; all by default).
+    linear_solver: "cholmod" (sparse Cholesky by CHOLMOD via cholespy), "superlu" (scipy's
+        SuperLU in symmetric mode) or "auto" (cholmod when cholespy is installed, else superlu).
+        Both give the same Newton step; they differ in time and memory (fill).
     """
 
     method: str = "newton"
@@ -93,6 +110,7 @@ class SolverConfig:
     gravity: tuple[float, float, float] = STANDARD_GRAVITY
     hessian: str = "exact_if_definite"
     terms: EnergyTerms = EnergyTerms()
+    linear_solver: str = "auto"
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -109,6 +127,10 @@ class SolverConfig:
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {self.dtype}")
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}")
+        if self.linear_solver == "cholmod" and cholespy is None:
+            raise ValueError("linear_solver='cholmod' needs the cholespy package (pip install cholespy)")
         if not isinstance(self.terms, EnergyTerms):
             raise ValueError(f"terms must be an EnergyTerms, got {type(self.terms).__name__}")
         self.terms.validate()
@@ -419,7 +441,7 @@ def newton_minimise(system, x: torch.Tensor, tolerance: float, config: SolverCon
             return x, iteration, True, failures
         fresh = factor is None or residual > config.refactor_ratio * last_residual
         if fresh:
-            factor, exact = _factorise(system, x, not force_projected)
+            factor, exact = _factorise(system, x, not force_projected, config.linear_solver)
         last_residual = residual
         direction = -factor.solve(gradient[0].double().reshape(-1).numpy())
         direction_t = torch.as_tensor(direction, dtype=x.dtype).reshape(1, -1, 3)
@@ -436,18 +458,89 @@ def newton_minimise(system, x: torch.Tensor, tolerance: float, config: SolverCon
     return x, config.max_iterations, system.residual(gradient) <= tolerance, failures
 
 
-def _factorise(system, x: torch.Tensor, exact: bool):
-    """SuperLU factors (symmetric mode, diagonal pivots) of the system's Newton matrix at x and
+def _factorise(system, x: torch.Tensor, exact: bool, linear_solver: str = "auto"):
+    """Factors of the system's Newton matrix at x (an object with solve(rhs) -> solution) and
     whether its membrane blocks are exact (kept only when the matrix is positive definite)."""
-    factor = splu(system.matrix(x, exact), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                  options={"SymmetricMode": True})
+    matrix = system.matrix(x, exact)
     system.factorisations[0] += 1
     if not exact:
         system.factorisations[1] += 1
-        return factor, False
-    if not _positive_definite(factor):
-        return _factorise(system, x, exact=False)
-    return factor, True
+    factor = positive_definite_factor(matrix, linear_solver)
+    if factor is not None:
+        return factor, exact
+    if exact:
+        return _factorise(system, x, False, linear_solver)
+    # the projected matrix is M/Δt² + PSD blocks; should rounding still break Cholesky, LU solves it
+    return _superlu(matrix), False
+
+
+def positive_definite_factor(matrix: sparse.csc_matrix, linear_solver: str = "auto"):
+    """Factors of a symmetric matrix (n × n CSC, float64) with solve(rhs (n,)) -> (n,), or None
+    when the matrix is not positive definite. linear_solver as SolverConfig.linear_solver."""
+    if linear_solver == "cholmod" or (linear_solver == "auto" and cholespy is not None):
+        return _CholmodFactor.of(matrix)
+    factor = _superlu(matrix)
+    return factor if _positive_definite(factor) else None
+
+
+def _superlu(matrix: sparse.csc_matrix):
+    """SuperLU factors in symmetric mode (diagonal pivots, so U's diagonal carries the inertia)."""
+    return splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+class _CholmodFactor:
+    """Sparse Cholesky factor L Lᵀ of a symmetric positive definite matrix by CHOLMOD (cholespy)."""
+
+    def __init__(self, solver) -> None:
+        self._solver = solver
+
+    @classmethod
+    def of(cls, matrix: sparse.csc_matrix) -> "_CholmodFactor | None":
+        """The factor, or None when CHOLMOD finds the matrix not positive definite."""
+        matrix = matrix.tocsc()
+        with _cholmod_messages():
+            try:
+                solver = cholespy.CholeskySolverD(matrix.shape[0], matrix.indptr.astype(np.int32),
+                                                  matrix.indices.astype(np.int32),
+                                                  np.ascontiguousarray(matrix.data, dtype=np.float64),
+                                                  cholespy.MatrixType.CSC)
+            except ValueError:  # cholespy's "Matrix is not positive definite!"
+                return None
+        return cls(solver)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        rhs = np.ascontiguousarray(rhs, dtype=np.float64)
+        solution = np.empty_like(rhs)
+        self._solver.solve(rhs, solution)
+        return solution
+
+
+_EXPECTED_CHOLMOD_MESSAGE = "CHOLMOD warning: not positive definite"
+_C_LIBRARY = ctypes.CDLL(None)
+
+
+@contextmanager
+def _cholmod_messages():
+    """Capture what CHOLMOD prints from C to stdout while factorising: its "not positive definite"
+    warning is the expected outcome of a definiteness test and is dropped; anything else (other
+    CHOLMOD messages, other threads' output) is written back to stdout afterwards. Redirects file
+    descriptor 1 for the duration (process-wide)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 1)
+        try:
+            yield
+        finally:
+            _C_LIBRARY.fflush(None)  # C stdio buffers the message when stdout is not a terminal
+            os.dup2(saved, 1)
+            os.close(saved)
+            capture.seek(0)
+            text = capture.read().decode(errors="replace")
+    kept = [line for line in text.splitlines(keepends=True) if not line.startswith(_EXPECTED_CHOLMOD_MESSAGE)]
+    if "".join(kept).strip():
+        sys.stdout.write("".join(kept))
+        sys.stdout.flush()
 
 
 def _line_search(system, x: torch.Tensor, direction: torch.Tensor, slope: float) -> torch.Tensor | None:

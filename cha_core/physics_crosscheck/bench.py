@@ -3,14 +3,15 @@
 A garment on the anny body driven by a motion clip. At the first resolution every setting runs:
 our solver at several tolerances / iteration caps / precisions / Hessians (exact-if-definite vs
 always projected), newton Style3D and VBD at several substeps × iterations; at the other
-resolutions (garments resampled up to 16k vertices) a fixed pair (our default, Style3D 2×10),
-scored against our solver at a tight tolerance on the same mesh. Above --own-max-vertices our
-direct solver does not fit the bench's time on this machine, and newton settings are scored
-against newton VBD 10×10 instead (labelled in the table). Scores: ε_g, vertex distance, ε_c
+resolutions (garments resampled up to 16k vertices) our default and newton Style3D 1×5, 2×10
+and VBD 1×200, scored against our solver at a tight tolerance on the same mesh. Above
+--own-max-vertices (default 4500: our solver covers 1k–4k vertices in the bench's ~30 min on
+the shared machine) our solver is left out and newton settings are scored against newton
+VBD 10×10 instead (labelled in the table). Scores: ε_g, vertex distance, ε_c
 GAPS, penetration, ε_e, ms/frame; the table is printed and out/bench/physics.png plots ε_g
 against ms/frame (the Pareto front).
 
-    cha bench physics [--quick] [--frames N] [--resolutions 1000,2000,4000,8000,16000] [--own-max-vertices 2500]
+    cha bench physics [--quick] [--frames N] [--resolutions 1000,2000,4000,8000,16000] [--own-max-vertices 4500]
                       [--garment tshirt] [--clip deepmimic_walk] [--no-newton] [--out out/bench]
 """
 from __future__ import annotations
@@ -36,12 +37,12 @@ NEWTON_SETTINGS = [NewtonConfig(solver="style3d", substeps=1, iterations=5),
                    NewtonConfig(solver="style3d", substeps=2, iterations=10),
                    NewtonConfig(solver="vbd", substeps=1, iterations=200),
                    NewtonConfig(solver="vbd", substeps=10, iterations=10)]
-RESOLUTION_SETTINGS = ([SolverConfig(tolerance=3e-1, max_iterations=30)], [NewtonConfig(solver="style3d", substeps=2, iterations=10)])
+OUR_RESOLUTION_SETTINGS = [SolverConfig(tolerance=3e-1, max_iterations=30)]
 NEWTON_REFERENCE = NewtonConfig(solver="vbd", substeps=10, iterations=10)
-"""Reference above --own-max-vertices, where our direct solver does not fit the bench's time."""
-NEWTON_ONLY_SETTINGS = [NewtonConfig(solver="style3d", substeps=1, iterations=5),
-                        NewtonConfig(solver="style3d", substeps=2, iterations=10),
-                        NewtonConfig(solver="vbd", substeps=1, iterations=200)]
+"""Reference above --own-max-vertices, where our solver is left out."""
+NEWTON_RESOLUTION_SETTINGS = [NewtonConfig(solver="style3d", substeps=1, iterations=5),
+                              NewtonConfig(solver="style3d", substeps=2, iterations=10),
+                              NewtonConfig(solver="vbd", substeps=1, iterations=200)]
 
 
 def newton_available() -> bool:
@@ -109,9 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference-iterations", type=int, default=TIGHT_REFERENCE.max_iterations,
                         help="Newton iterations per contact round of the reference (it stops short of its "
                              "tolerance on fast lead-in steps with 60)")
-    parser.add_argument("--own-max-vertices", type=int, default=2500,
-                        help="above this our solver is left out and newton VBD 10x10 is the reference (our "
-                             "SuperLU factorisation grows from ~0.1 s at 3.6k unknowns to ~10 s at 12k on a loaded core)")
+    parser.add_argument("--own-max-vertices", type=int, default=4500,
+                        help="above this our solver is left out and newton VBD 10x10 is the reference (one "
+                             "factorisation takes ~0.5 s at 4k vertices, ~3 s at 16k on one core; a 4k frame "
+                             "of the reference takes minutes on the shared machine)")
     parser.add_argument("--out", default="out/bench", help="output folder for physics.png")
     args = parser.parse_args(argv)
     frames = args.frames or 1
@@ -129,10 +131,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         if scene.vertex_count > args.own_max_vertices:
             if use_newton:
-                rows.extend(run_sweep(scene, [], NEWTON_ONLY_SETTINGS, reference=NEWTON_REFERENCE, progress=True))
+                rows.extend(run_sweep(scene, [], NEWTON_RESOLUTION_SETTINGS, reference=NEWTON_REFERENCE, progress=True))
             continue
-        settings = (ours, newton) if index == 0 else (RESOLUTION_SETTINGS[0],
-                                                     RESOLUTION_SETTINGS[1] if use_newton else [])
+        settings = (ours, newton) if index == 0 else (OUR_RESOLUTION_SETTINGS,
+                                                     NEWTON_RESOLUTION_SETTINGS if use_newton else [])
         rows.extend(run_sweep(scene, *settings, reference=reference, progress=True))
     table = format_table(rows)
     print(f"cloth solver sweep: {args.garment} on anny, {args.clip}, {frames} frames at 30 fps; reference = "

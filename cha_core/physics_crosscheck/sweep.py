@@ -221,4 +221,5 @@ def describe(config: SolverConfig | NewtonConfig) -> str:
         return f"{config.substeps}x{config.iterations}{linear}"
     precision = "f32" if config.dtype == torch.float32 else "f64"
     hessian = " projected" if config.hessian == "projected" else ""
-    return f"{config.method} tol={config.tolerance:g} it<={config.max_iterations} {precision}{hessian}"
+    linear = " superlu" if config.linear_solver == "superlu" else ""
+    return f"{config.method} tol={config.tolerance:g} it<={config.max_iterations} {precision}{hessian}{linear}"
