@@ -234,4 +234,8 @@ def test_the_network_sees_an_upright_body_whatever_the_input_frame(avatar):
         for a, b in zip(upright.garments, flipped.garments):  # the same animation, rotated with the body
             offset_a = a - upright.body.mean(0)
             offset_b = flip.inv().apply(b - flipped.body.mean(0))
-            assert np.abs(offset_a - offset_b).max() < 2e-3
+            difference = np.linalg.norm(offset_a - offset_b, axis=1)
+            # a few vertices on the global optimisation's contact and separation hinges switch sides on
+            # the two frames' float32 rounding (measured: at most 6 of 4.3k vertices over 1 mm, the
+            # farthest 5.4 mm); gravity along the wrong axis would move every vertex by ~9 cm in 4 frames
+            assert np.percentile(difference, 99) < 1e-3 and difference.max() < 1e-2

@@ -2,9 +2,10 @@
 self-supervised physics-loss training (`cha train dynamics`) and the inference API.
 
 - `graph`: knn_edges, farthest_point_sampling, coarse_level, body_proximity, push_out_of_body,
-  StrainLimiter.
+  without_inward_motion, StrainLimiter (local–global strain limiting).
 - `features`: FeatureConfig, GarmentGraph, BodyFrame, frame_inputs (network inputs of a frame).
-- `model`: ModelConfig, ClothDynamicsNet (coarse + fine GraphLevel), integrate.
+- `model`: ModelConfig, ClothDynamicsNet (coarse + fine GraphLevel), TracedNet (traced + frozen, for
+  inference), integrate.
 - `loss`: GarmentPhysics, step_problem, physics_loss (incremental potential, Eq. 14).
 - `sequences`: training motion from make_subject / load_clip / AvatarPoser.
 - `train`: Trainer, TrainConfig, main (`cha train dynamics`).

@@ -14,9 +14,11 @@ All index arrays are int64; edges are (2, E) rows (source, target), messages flo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import sparse
+from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 
@@ -43,7 +45,8 @@ def knn_edges(positions: np.ndarray, k: int = 8) -> np.ndarray:
     target = index.reshape(-1)
     keep = source != target
     source, target = source[keep], target[keep]
-    pairs = np.unique(np.concatenate([source * count + target, target * count + source]))
+    pairs = np.sort(np.concatenate([source * count + target, target * count + source]))
+    pairs = pairs[np.concatenate([[True], pairs[1:] != pairs[:-1]])]  # = np.unique (which hashes: 30x slower at 50k)
     return np.stack([pairs // count, pairs % count]).astype(np.int64)
 
 
@@ -159,21 +162,46 @@ def push_out_of_body(points: np.ndarray, proximity: BodyProximity, body_vertices
     return pushed
 
 
+def without_inward_motion(moved: np.ndarray, before: np.ndarray, proximity: BodyProximity,
+                          body_vertices: np.ndarray, margin: float) -> np.ndarray:
+    """moved (V, 3) with the part of (moved − before) that points into the body removed for every
+    vertex whose `before` position (V, 3) lies within `margin` m of its nearest body vertex's tangent
+    plane (from `proximity`); other vertices keep their motion. Returns a new (V, 3) array."""
+    near = proximity.near
+    result = np.array(moved, dtype=np.float64)
+    nearest, normal = proximity.nearest[near], proximity.normal[near]
+    distance = np.einsum("ij,ij->i", before[near] - body_vertices[nearest], normal)
+    inward = np.minimum(np.einsum("ij,ij->i", result[near] - before[near], normal), 0.0) * (distance < margin)
+    result[near] -= inward[:, None] * normal
+    return result
+
+
 @dataclass(frozen=True)
 class StrainLimiter:
-    """Strain limiting on the rest-space KNN graph (Provot-style, topology-free).
+    """Strain limiting on the rest-space KNN graph (topology-free), as one global projection.
 
     incidence (E, V) sparse: +1 at each undirected rest-neighbour pair's second vertex, −1 at its
-    first, so incidence @ x gives the edge vectors; rest_length (E,) m. `apply` shortens every
-    edge stretched beyond (1 + max_stretch) × rest length by moving both ends towards each other
-    (Jacobi averaging over the stretched edges of a vertex), `iterations` times.
+    first, so incidence @ x gives the edge vectors; rest_length (E,) m; anchor: weight of staying
+    at the given points against the edge targets (dimensionless: each edge term weighs 1).
+
+    `apply` is a local–global projection (projective-dynamics style): the local step clamps every
+    edge's length to [(1 − max_compression), (1 + max_stretch)] × rest length along its current
+    direction, the global step moves all points at once to
+        argmin_x Σ_e ‖(incidence x)_e − target_e‖² + anchor ‖x − points‖²,
+    a sparse SPD system (incidence^T incidence + anchor I) factorised once per garment. One global
+    step spreads a correction over the whole garment; the Jacobi edge averaging it replaces moved
+    it one edge per pass, and with 4 passes per frame the held-out T-shirt's edges were still
+    30 % (p90) over their rest length after 45 frames (docs/dynamics.md).
     """
 
     incidence: sparse.csr_matrix
     rest_length: np.ndarray
+    anchor: float = 0.1
 
     @classmethod
-    def build(cls, rest_vertices: np.ndarray, k: int = 6) -> "StrainLimiter":
+    def build(cls, rest_vertices: np.ndarray, k: int = 6, anchor: float = 0.1) -> "StrainLimiter":
+        if not anchor > 0:
+            raise ValueError(f"anchor must be > 0, got {anchor}")
         rest = np.asarray(rest_vertices, np.float64)
         edges = knn_edges(rest, k)
         first, second = edges[:, edges[0] < edges[1]]  # each undirected pair once
@@ -181,25 +209,37 @@ class StrainLimiter:
         incidence = sparse.csr_matrix((np.concatenate([np.ones(count), -np.ones(count)]),
                                        (np.tile(np.arange(count), 2), np.concatenate([second, first]))),
                                       shape=(count, len(rest)))
-        return cls(incidence, np.linalg.norm(rest[second] - rest[first], axis=1))
+        return cls(incidence, np.linalg.norm(rest[second] - rest[first], axis=1), float(anchor))
 
-    def apply(self, points: np.ndarray, max_stretch: float, iterations: int, relaxation: float = 1.5
-              ) -> np.ndarray:
-        """(V, 3) new array with edge stretch limited (points (V, 3) m); relaxation in (0, 2):
-        over-relaxation of the Jacobi averaging (1: plain averaging, slow on wide stretch)."""
-        x = np.array(points, dtype=np.float64)
-        if self.incidence.shape[0] == 0:
-            return x
-        limit = (1.0 + max_stretch) * self.rest_length
+    @cached_property
+    def _system(self):
+        """(the LU factors of the global matrix (scipy SuperLU), incidence^T as CSR)."""
         transpose = self.incidence.T.tocsr()
-        touches = abs(transpose)
+        matrix = (transpose @ self.incidence + self.anchor * sparse.identity(self.incidence.shape[1])).tocsc()
+        return splu(matrix), transpose
+
+    def factorise(self) -> None:
+        """Factorise the global matrix now (else on the first `apply`): ~25 ms at 4k vertices."""
+        self._system  # a cached_property: computed on first access
+
+    def apply(self, points: np.ndarray, max_stretch: float, iterations: int, max_compression: float | None = None
+              ) -> np.ndarray:
+        """(V, 3) new float64 array: points (V, 3) m after `iterations` local–global passes
+        (stops early once no edge is outside its limits); max_compression None: edges may shorten freely."""
+        x = np.array(points, dtype=np.float64)
+        if self.incidence.shape[0] == 0 or iterations <= 0:
+            return x
+        upper = (1.0 + max_stretch) * self.rest_length
+        lower = np.zeros_like(upper) if max_compression is None else (1.0 - max_compression) * self.rest_length
+        factors, transpose = self._system
+        anchored = self.anchor * x
         for _ in range(iterations):
             offset = self.incidence @ x
             length = np.sqrt(np.einsum("ij,ij->i", offset, offset))
-            excess = np.maximum(1.0 - limit / np.maximum(length, 1e-12), 0.0)
-            if not excess.any():
+            clamped = np.clip(length, lower, upper)
+            if np.array_equal(clamped, length):
                 break
-            # half the excess from each end, along the edge; averaged over a vertex's stretched edges
-            hits = touches @ (excess > 0).astype(np.float64)
-            x -= relaxation * (transpose @ (0.5 * excess[:, None] * offset)) / np.maximum(hits, 1.0)[:, None]
+            target = offset * (clamped / np.maximum(length, 1e-12))[:, None]
+            right = transpose @ target + anchored
+            x = factors.solve(right)
         return x

@@ -11,10 +11,11 @@ velocities) and the KNN graphs between rebuilds (every `rebuild_every` frames, o
 positions). Several garments on one body share one prepared body per frame: pass
 `dynamics.prepare_body(body_next, body_faces)` instead of the array (normals and KD-tree once).
 `start` moves vertices that lie inside the body (or closer than the clearance) out of it; each
-step ends with a Projection: strain limiting on the rest KNN graph (graph.StrainLimiter: an
-inference-time guard, the shipped network was trained without it) and the collision projection
-the network was trained with (graph.push_out_of_body); Projection.off() gives the raw network.
-The hot path is float32 under torch.inference_mode.
+step ends with a Projection: strain limiting on the rest KNN graph (graph.StrainLimiter, one
+local–global pass with a factorised global step: an inference-time guard, the shipped network was
+trained without it) and the collision projection the network was trained with
+(graph.push_out_of_body); Projection.off() gives the raw network. The network runs traced and
+frozen (model.TracedNet) in float32 under torch.inference_mode.
 """
 from __future__ import annotations
 
@@ -26,8 +27,8 @@ import numpy as np
 import torch
 
 from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig, GarmentGraph, GraphCache, frame_inputs
-from cha_core.dynamics.graph import StrainLimiter, push_out_of_body
-from cha_core.dynamics.model import ClothDynamicsNet, integrate
+from cha_core.dynamics.graph import StrainLimiter, push_out_of_body, without_inward_motion
+from cha_core.dynamics.model import ClothDynamicsNet, TracedNet, integrate
 from cha_core.dynamics.sequences import START_CLEARANCE_M, clear_of_body
 from cha_core.garments import Material
 
@@ -37,13 +38,21 @@ DEFAULT_PROJECTION_CLEARANCE_M = 2e-3
 
 @dataclass(frozen=True)
 class Projection:
-    """What ends every step, in training rollouts and at inference: strain limiting on the rest
-    KNN graph (edges at most 1 + strain_limit times their rest length, strain_limit_iterations
-    Jacobi passes; 0 passes: off), then the collision projection to `clearance` m (0: off)."""
+    """What ends every step, in training rollouts and at inference.
+
+    With strain limiting on (strain_limit_iterations > 0 local–global passes of graph.StrainLimiter,
+    edges at most 1 + strain_limit times their rest length, strain_anchor: the weight of staying at
+    the network's prediction): the collision projection to `clearance` m, strain limiting, in which a
+    vertex within contact_margin m of the body may not move further into it
+    (graph.without_inward_motion), then the collision projection again. Without it: the collision
+    projection alone (clearance 0: off), as in training rollouts.
+    """
 
     clearance: float = DEFAULT_PROJECTION_CLEARANCE_M
     strain_limit: float = 0.1
-    strain_limit_iterations: int = 4
+    strain_limit_iterations: int = 1
+    strain_anchor: float = 0.1
+    contact_margin: float = 0.01
 
     @classmethod
     def off(cls) -> "Projection":
@@ -51,14 +60,25 @@ class Projection:
         return cls(0.0, 0.1, 0)
 
     def validate(self) -> None:
-        if not (self.clearance >= 0 and self.strain_limit > 0 and self.strain_limit_iterations >= 0):
-            raise ValueError(f"need clearance >= 0, strain_limit > 0, strain_limit_iterations >= 0: {self}")
+        if not (self.clearance >= 0 and self.strain_limit > 0 and self.strain_limit_iterations >= 0
+                and self.strain_anchor > 0 and self.contact_margin >= 0):
+            raise ValueError("need clearance >= 0, strain_limit > 0, strain_limit_iterations >= 0, "
+                             f"strain_anchor > 0, contact_margin >= 0: {self}")
+
+    def limiter(self, rest_vertices: np.ndarray, k: int) -> StrainLimiter:
+        """The StrainLimiter of a garment's rest vertices (V, 3) for this projection."""
+        return StrainLimiter.build(rest_vertices, k, self.strain_anchor)
 
     def apply(self, x_next: np.ndarray, limiter: StrainLimiter, proximity, body_vertices: np.ndarray
               ) -> np.ndarray:
         """x_next (V, 3) after strain limiting and collision projection (new array)."""
         if self.strain_limit_iterations > 0:
-            x_next = limiter.apply(x_next, self.strain_limit, self.strain_limit_iterations)
+            if self.clearance > 0:
+                pushed = push_out_of_body(x_next, proximity, body_vertices, self.clearance)
+                limited = limiter.apply(pushed, self.strain_limit, self.strain_limit_iterations)
+                x_next = without_inward_motion(limited, pushed, proximity, body_vertices, self.contact_margin)
+            else:
+                x_next = limiter.apply(x_next, self.strain_limit, self.strain_limit_iterations)
         if self.clearance > 0:
             x_next = push_out_of_body(x_next, proximity, body_vertices, self.clearance)
         return x_next
@@ -88,12 +108,15 @@ class ClothDynamics:
         checkpoint: path of a `cha train dynamics` checkpoint, or its loaded dict (default: the
             shipped cha_core/dynamics/weights/dynamics.pt).
         rebuild_every: override of the KNN rebuild interval (frames) from the checkpoint.
-        projection: what ends every step (default Projection(): strain limiting, then the
-            collision projection the network was trained with; Projection.off(): raw network).
+        projection: what ends every step (default Projection(): the collision projection the
+            network was trained with, strain limiting, the collision projection again;
+            Projection.off(): raw network).
+        traced: run the network traced and frozen (model.TracedNet: the eager results to 1e-5,
+            15 % faster); False: the eager module.
     """
 
     def __init__(self, checkpoint: str | Path | dict = DEFAULT_CHECKPOINT, rebuild_every: int | None = None,
-                 projection: Projection | None = None):
+                 projection: Projection | None = None, traced: bool = True):
         from cha_core.dynamics.train import model_config_from_dict
 
         state = checkpoint if isinstance(checkpoint, dict) else torch.load(
@@ -102,24 +125,26 @@ class ClothDynamics:
         model.load_state_dict(state["model"])
         features = FeatureConfig(**state["feature_config"])
         self._setup(model, features if rebuild_every is None else replace(features, rebuild_every=rebuild_every),
-                    "both" if state.get("stage", "fine") == "fine" else "coarse", projection or Projection())
+                    "both" if state.get("stage", "fine") == "fine" else "coarse", projection or Projection(), traced)
         self.provenance = {key: state[key] for key in ("command", "recipe", "held_out", "step", "seconds")
                            if key in state}
 
     @classmethod
     def from_model(cls, model: ClothDynamicsNet, feature_config: FeatureConfig, levels: str = "both",
-                   projection: Projection | None = None) -> "ClothDynamics":
-        """Wrap an in-memory model (tests, evaluation during training)."""
+                   projection: Projection | None = None, traced: bool = False) -> "ClothDynamics":
+        """Wrap an in-memory model (tests, evaluation during training); eager by default, since a
+        traced network keeps the weights it was traced with."""
         dynamics = cls.__new__(cls)
-        dynamics._setup(model, feature_config, levels, projection or Projection())
+        dynamics._setup(model, feature_config, levels, projection or Projection(), traced)
         dynamics.provenance = {}
         return dynamics
 
     def _setup(self, model: ClothDynamicsNet, feature_config: FeatureConfig, levels: str,
-               projection: Projection) -> None:
+               projection: Projection, traced: bool) -> None:
         feature_config.validate()
         projection.validate()
         self.model = model.float().eval()
+        self._traced = TracedNet(self.model, levels) if traced else None
         self.feature_config = feature_config
         self.levels = levels
         self.projection = projection
@@ -160,8 +185,20 @@ class ClothDynamics:
         surface = self.body_surface(faces, len(body))
         cleared = clear_of_body(positions, body, faces, START_CLEARANCE_M).astype(np.float32)
         previous = previous + (cleared - positions)
-        return GarmentState(graph, cleared, previous, body.copy(), faces, surface,
-                            StrainLimiter.build(graph.rest_vertices, self.feature_config.k), float(dt))
+        state = GarmentState(graph, cleared, previous, body.copy(), faces, surface,
+                             self.projection.limiter(graph.rest_vertices, self.feature_config.k), float(dt))
+        self._prepare(state)
+        return state
+
+    def _prepare(self, state: GarmentState) -> None:
+        """Trace the network and factorise the strain limiter now, so that the first step is not slow."""
+        if self.projection.strain_limit_iterations > 0:
+            state.limiter.factorise()
+        if self._traced is not None:
+            inputs, _ = frame_inputs(state.graph, state.x_current, state.x_current, BodyFrame(state.body_vertices,
+                                     state.body_surface), np.zeros_like(state.body_vertices), state.dt,
+                                     self.feature_config)
+            self._traced.prepare(inputs)
 
     def step(self, state: GarmentState, body_next: np.ndarray | BodyFrame) -> np.ndarray:
         """Advance one frame against the body at t + 1 ((N, 3) vertices or a prepared BodyFrame);
@@ -176,9 +213,9 @@ class ClothDynamics:
                                            state.dt, self.feature_config, state.cache)
         featured = time.perf_counter()
         with torch.inference_mode():
-            prediction = self.model(inputs, self.levels)
+            acceleration = self.model(inputs, self.levels).total if self._traced is None else self._traced(inputs)
             x_next = integrate(torch.from_numpy(state.x_current), torch.from_numpy(state.x_previous),
-                               prediction.total, state.dt).numpy()
+                               acceleration, state.dt).numpy()
         predicted = time.perf_counter()
         x_next = self.projection.apply(x_next, state.limiter, inputs.proximity, body.vertices)
         self.last_timing = {"features": featured - started, "network": predicted - featured,

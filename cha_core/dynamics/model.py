@@ -158,8 +158,13 @@ class Prediction:
 
 
 def blend(values: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Σ_m w_vm values[index_vm]: (V, L) from coarse rows (C, L), index and weight (V, m)."""
-    return (values[index] * weight[..., None]).sum(1)
+    """Σ_m w_vm values[index_vm]: (V, L) from coarse rows (C, L), index and weight (V, m).
+
+    One (V, L) gather per column m instead of a (V, m, L) gather: 4x faster at V = 4k, L = 48."""
+    blended = values.index_select(0, index[:, 0]) * weight[:, :1]
+    for column in range(1, index.shape[1]):
+        blended = blended + values.index_select(0, index[:, column]) * weight[:, column:column + 1]
+    return blended
 
 
 class ClothDynamicsNet(nn.Module):
@@ -188,6 +193,64 @@ class ClothDynamicsNet(nn.Module):
         fine_output, _ = self.fine(torch.cat([inputs.node, coarse, latent], 1), inputs.edges, inputs.edge,
                                    inputs.body_target, inputs.body_edge)
         return Prediction(scale * coarse, scale * (coarse + fine_output))
+
+
+INPUT_FIELDS = ("node", "edges", "edge", "body_target", "body_edge", "coarse_nodes", "coarse_edges", "coarse_edge",
+                "coarse_body_target", "coarse_body_edge", "interpolation_index", "interpolation_weight")
+
+
+class _TotalAcceleration(nn.Module):
+    """forward(*the tensors of a FrameInputs, in INPUT_FIELDS order) -> total acceleration (V, 3)."""
+
+    def __init__(self, net: ClothDynamicsNet, levels: str):
+        super().__init__()
+        self.net = net
+        self.levels = levels
+
+    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+        return self.net(FrameInputs(*tensors), self.levels).total
+
+
+class TracedNet:
+    """The total acceleration of a ClothDynamicsNet, traced (torch.jit.trace + freeze) for inference.
+
+    Tracing removes the Python overhead of ~100 module calls per forward (15 % of the network's time
+    at 4k vertices). The traced graph does not depend on vertex or edge counts (checked against the
+    eager model on other garments in tests/test_dynamics_speed.py); it is traced once per count of
+    interpolation columns, on the first inputs it sees. Call it under torch.inference_mode; it keeps
+    a reference to `net`, so later weight changes need a new TracedNet.
+    """
+
+    def __init__(self, net: ClothDynamicsNet, levels: str = "both"):
+        if levels not in ("both", "coarse"):
+            raise ValueError(f"levels must be 'both' or 'coarse', got {levels!r}")
+        self.net = net.eval()
+        self.levels = levels
+        self._traced: dict[int, torch.jit.ScriptModule] = {}
+
+    def __call__(self, inputs: FrameInputs) -> torch.Tensor:
+        return self.prepare(inputs)(*(getattr(inputs, name) for name in INPUT_FIELDS))
+
+    def prepare(self, inputs: FrameInputs) -> torch.jit.ScriptModule:
+        """The traced module for inputs like these (traced now if it is not yet: ~0.5 s)."""
+        if inputs.node.ndim != 2 or inputs.node.shape[1] != NODE_FEATURES:
+            raise ValueError(f"node features must be (V, {NODE_FEATURES}), got {tuple(inputs.node.shape)}")
+        columns = int(inputs.interpolation_index.shape[1])
+        if columns not in self._traced:
+            self._traced[columns] = self._trace(tuple(getattr(inputs, name) for name in INPUT_FIELDS))
+        return self._traced[columns]
+
+    def _trace(self, tensors: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
+        import warnings
+
+        with warnings.catch_warnings():
+            # the input checks become trace-time constants (they hold for every input of this net), and
+            # torch 2.13 marks torch.jit deprecated; requirements.txt pins it
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            with torch.no_grad():
+                traced = torch.jit.trace(_TotalAcceleration(self.net, self.levels), tensors, check_trace=False)
+                return torch.jit.freeze(traced.eval())
 
 
 def integrate(x_current: torch.Tensor, x_previous: torch.Tensor, acceleration: torch.Tensor, dt: float
