@@ -17,7 +17,6 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-import torch
 from rclpy.node import Node
 from visualization_msgs.msg import Marker
 
@@ -25,7 +24,7 @@ from cha_core.dynamics.global_opt import GlobalOptConfig
 from cha_core.dynamics.runtime import DEFAULT_CHECKPOINT, SOLVERS, GarmentAnimator, animator_config_from_parameters
 from cha_ros.conversions import avatar_frame_to_msg, avatar_from_msg, body_params_from_msg, get_message, stamp_to_ns
 from cha_ros.marker import AvatarMarkerBuilder
-from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, guarded, run_node
+from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, declare_torch_threads, guarded, run_node
 
 REPO = Path(__file__).resolve().parent.parent
 NO_AVATAR_WARN_PERIOD_S = 2.0
@@ -67,10 +66,7 @@ class DynamicsNode(Node):
                                             "triangle budget of the marker preview (body + garments)")
         self.default_frame_id = declare(self, "frame_id", "world",
                                         "frame_id of the output when body_params carry none")
-        torch_threads = declare(self, "torch_threads", 1,
-                                "torch intra-op threads (1: the graph's nodes share the cores)")
-        if torch_threads > 0:
-            torch.set_num_threads(torch_threads)
+        declare_torch_threads(self)
         self.diagnostics = Diagnostics(self)
         config = animator_config_from_parameters(settings)
         try:
