@@ -6,8 +6,9 @@ out/avatars), pass 2 animates it with the dynamics node (garments by the dynamic
 the global optimisation, or --solver). --saved-avatar skips the building and animates the
 saved avatar bags/demo_avatar.npz instead (config/graph_saved_avatar.yaml). Writes the rerun
 recording out/demo.rrd and the session bag out/session, then prints the per-stage latency
-table and, for a bag with ground truth (bags/demo has it), how far the built avatar's garments
-are from the true ones. With --serve the rerun web viewer is served on 127.0.0.1 and the graph keeps running
+table and, for a bag with ground truth (bags/demo has it), how far the avatar's garments are from
+the true ones at rest and while animated (with --saved-avatar the avatar is the true subject
+itself, so the animated distances are the garment dynamics' own error). With --serve the rerun web viewer is served on 127.0.0.1 and the graph keeps running
 after the bag until Ctrl-C.
 """
 from __future__ import annotations
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"built avatars: {args.out / 'avatars'}")
     print()
     print(analyse_session(session).table())
-    accuracy = avatar_accuracy(session, args.bag) if not args.saved_avatar else None
+    accuracy = avatar_accuracy(session, args.bag)
     if accuracy is not None:
         print()
         print(accuracy.table())
