@@ -10,6 +10,7 @@ import trimesh
 from cha_core.avatar.model import GarmentData, MeshData
 from cha_core.effects import (EFFECTS, BodyMotion, EffectsConfig, LayerGap, PlannedStepper, analyze_garments,
                               body_motion, layer_gap, plan_frame, project_out_of_body, view_fraction)
+from cha_core.effects.bench import Run, Scene, layer_violation_percent
 from cha_core.garments.geometry import SurfaceQuery, compact
 from cha_core.physics import SolverConfig
 from cha_core.physics.scenes import sphere_body
@@ -323,3 +324,26 @@ def test_stepper_measures_the_cheap_path_error_and_revalidates_it():
     assert all(result.plan.garments["band"].mode == "simulate" for result in sliding)
     assert "(>= 0.5 mm)" in sliding[-1].plan.garments["band"].reasons[1]
 
+
+def test_without_separation_a_heavy_outer_layer_sinks_through_the_inner_one():
+    # the bench's tshirt_over_undershirt in small: a cap 4.5 mm over a snug cap, both dropped onto the sphere
+    # under gravity; the outer one is 5x heavier per area (denim over a light undershirt), so on the body's
+    # collision hinge alone it sinks deeper than the inner one (equal weights would end where the inner one is)
+    undershirt = shell("undershirt", 0.012, (0.0, 1.0), subdivisions=2)
+    heavy = shell("tshirt", 0.0165, (0.0, 1.0), layer=1, subdivisions=2)
+    heavy = GarmentData(**{**heavy.__dict__, "density": 5 * undershirt.density})
+    config = EffectsConfig(tight_fit_m=0.0).with_force(inertia=True)
+    analysis = analyze_garments(*BODY, [heavy, undershirt], config)
+    scene = Scene("cap_over_cap", [heavy, undershirt], [BODY[0]], [], BODY[1], "still")
+    crossing = {}
+    for label, run_config in (("planned", config), ("off", config.with_force(separation=False))):
+        frames = [result for result, _ in run_stepper([heavy, undershirt], run_config, 3)]
+        kept = [result.kept_vertices.get(("tshirt", "undershirt"), 0) for result in frames]
+        if label == "planned":
+            assert all(result.plan.garments["tshirt"].separation_from == ("undershirt",) for result in frames)
+            assert min(kept) > 0.9 * len(heavy.mesh.vertices)
+        else:
+            assert kept == [0, 0, 0]
+        assert all(np.isfinite(x).all() for result in frames for x in result.positions.values())
+        crossing[label] = layer_violation_percent(Run(frames, 0.0), scene, analysis)
+    assert crossing["planned"] == 0.0 and crossing["off"] > 20.0

@@ -11,9 +11,19 @@ settled on its first pose (6 implicit steps of 0.25 s, at most 30 iterations eac
 with the skinned velocity; ClothSolver at tolerance 0.1 m/s², float64. Prints a table and
 writes out/bench/effects.png.
 
+Separation matters on `tshirt_over_undershirt`: a T-shirt (3 cm ease) over a tight undershirt
+(5 mm ease); settled, the T-shirt rests on the undershirt at the shoulders, so without
+the separation term it sinks through it onto the body.
+
+Times: ms per frame = CPU time (time.process_time, all threads of this process) of the
+stepper's step (plan + garment updates), so that other processes' load on a shared machine does
+not enter the saving.
+
 Error columns: ε_g mm = mean over frames of the Chamfer distance (cha_core.metrics) to the
 full simulation, over all garments; in-view ε_g counts only garments the viewer sees;
-layer % = outer-garment vertices closer to the body than the inner garment under them (last frame).
+layer % = outer-garment vertices closer to the body than the inner garment under them (last frame);
+kept = outer vertices the joint solver kept outside the inner garment, mean per frame of the full
+run (0: the separation term never engaged).
 """
 from __future__ import annotations
 
@@ -53,11 +63,18 @@ class Scene:
 
 @dataclass
 class Run:
+    """The frames of one run and the CPU time of its steps (s)."""
+
     frames: list[FrameResult]
+    cpu_s: float
 
     @property
     def ms(self) -> float:
-        return float(sum(sum(frame.ms.values()) for frame in self.frames))
+        return 1e3 * self.cpu_s
+
+    def kept_per_frame(self) -> float:
+        """Outer vertices kept by the separation term, summed over pairs, mean per frame."""
+        return float(np.mean([sum(frame.kept_vertices.values()) for frame in self.frames]))
 
     def modes(self) -> str:
         seen = []
@@ -103,8 +120,13 @@ def build_scenes(frames: int, edge_m: float) -> tuple[dict[str, Scene], object]:
     tshirt = make_garment("tshirt", body, GarmentSize(ease_m=0.03), inner=[leggings])
     cropped = make_garment("tanktop", body, GarmentSize(ease_m=0.03, length=0.3), name="crop_top")
     tight_top = make_garment("tshirt", body, GarmentSize(ease_m=0.005), name="tight_top")
+    undershirt = GarmentData(**{**make_garment("tshirt", body, GarmentSize(ease_m=0.005), name="undershirt").__dict__,
+                                "layer": 0})
+    over_undershirt = make_garment("tshirt", body, GarmentSize(ease_m=0.03), inner=[undershirt], name="outer_tshirt")
     coarse = {"leggings": coarse_garment(leggings, body, edge_m), "tshirt": coarse_garment(tshirt, body, edge_m),
               "crop_top": coarse_garment(cropped, body, edge_m), "tight_top": coarse_garment(tight_top, body, edge_m),
+              "undershirt": coarse_garment(undershirt, body, edge_m),
+              "outer_tshirt": coarse_garment(over_undershirt, body, edge_m),
               "low_leggings": coarse_garment(GarmentData(**{**leggings.__dict__, "name": "low_leggings"}),
                                              body, edge_m, keep_below_m=-0.03)}
     garments = coarse
@@ -134,7 +156,7 @@ def build_scenes(frames: int, edge_m: float) -> tuple[dict[str, Scene], object]:
 
     scenes = {
         "two_layers_apart": scene("two_layers_apart", ["crop_top", "low_leggings"], "walk"),
-        "top_over_leggings": scene("top_over_leggings", ["tshirt", "leggings"], "walk"),
+        "tshirt_over_undershirt": scene("tshirt_over_undershirt", ["outer_tshirt", "undershirt"], "walk"),
         "tight_top": scene("tight_top", ["tight_top"], "walk"),
         # inertia forced on, so that the still body's static update does not preempt the rule
         "tight_top_still": scene("tight_top_still", ["tight_top"], "still", force={"inertia": True}),
@@ -180,13 +202,15 @@ def run_scene(scene: Scene, config: EffectsConfig, solver_config, canonical,
     # the settled garments start with the skinned velocity of the first frame
     previous = {name: start[name] - (skinned[1][name] - skinned[0][name]) for name in start}
     stepper.reset(scene.body_frames[1], start, skinned[1], previous, scene.body_frames[0])
-    frames, agreeing = [], dict.fromkeys(compare or {}, 0)
+    frames, agreeing, cpu_s = [], dict.fromkeys(compare or {}, 0), 0.0
     for body_next, skinned_next in zip(scene.body_frames[2:], skinned[2:]):
         own = stepper.plan(body_next, skinned_next, scene.camera).signature()
         for key, other in (compare or {}).items():
             agreeing[key] += stepper.plan(body_next, skinned_next, scene.camera, other).signature() == own
+        started = time.process_time()
         frames.append(stepper.step(body_next, skinned_next, scene.camera))
-    return Run(frames), agreeing
+        cpu_s += time.process_time() - started
+    return Run(frames, cpu_s), agreeing
 
 
 def geometric_error_mm(run: Run, reference: Run, camera=None, margin_px: float = 32.0) -> float:
@@ -229,7 +253,7 @@ def body_collision_percent(run: Run, scene: Scene) -> float:
 
 
 CASES = (
-    ("separation", "two_layers_apart", "absent"), ("separation", "top_over_leggings", "matters"),
+    ("separation", "two_layers_apart", "absent"), ("separation", "tshirt_over_undershirt", "matters"),
     ("cloth_dynamics", "tight_top_still", "absent"), ("cloth_dynamics", "tight_top", "matters"),
     ("cloth_dynamics", "loose_tshirt", "matters"),
     ("inertia", "still_body", "absent"), ("inertia", "loose_tshirt", "matters"),
@@ -267,8 +291,8 @@ def main(argv: list[str] | None = None) -> int:
             settled[key] = settle(scene, solver_config)
         scene.start = settled[key]
     print(f"scenes built in {time.perf_counter() - started:.1f} s; garment vertices: "
-          + ", ".join(f"{g.name} {len(g.mesh.vertices)}" for g in scenes["top_over_leggings"].garments
-                      + scenes["two_layers_apart"].garments))
+          + ", ".join(f"{g.name} {len(g.mesh.vertices)}" for g in scenes["tshirt_over_undershirt"].garments
+                      + scenes["two_layers_apart"].garments + scenes["loose_tshirt"].garments))
     rows, auto_runs = [], {}
     for effect, scene_name, case in tqdm(CASES, desc="effects cases"):
         scene = scenes[scene_name]
@@ -294,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
             "view_eps_g": geometric_error_mm(other, reference, scene.camera) if scene.camera is not None else None,
             "layer": layer_violation_percent(other, scene, analysis) if analysis.overlaps else None,
             "ref_layer": layer_violation_percent(reference, scene, analysis) if analysis.overlaps else None,
+            "kept": reference.kept_per_frame() if effect == "separation" else None,
             "body": body_collision_percent(other, scene)})
     print_table(rows, args)
     plot(rows, args.out)
@@ -307,9 +332,10 @@ def _cell(value, digits: int = 2) -> str:
 
 def print_table(rows: list[dict], args) -> None:
     print(f"\nfull = the same scene with the effect forced on; {args.frames} frames at 30 fps, "
-          f"garment edge {args.edge} m, ms per frame (garment updates only)")
+          f"garment edge {args.edge} m, CPU ms per frame (the stepper's step: plan + garment updates)")
     header = (f"{'effect':<21} {'scene':<29} {'case':<8} {'planner':<8} {'vs full':<10} {'full ms':>8} "
-              f"{'ms':>8} {'saved':>6} {'ε_g mm':>7} {'view ε_g':>8} {'layer %':>8} {'ε_c %':>6}  modes")
+              f"{'ms':>8} {'saved':>6} {'ε_g mm':>7} {'view ε_g':>8} {'layer %':>11} {'kept':>5} {'ε_c %':>6}"
+              "  modes")
     print(header)
     print("-" * len(header))
     for row in rows:
@@ -317,8 +343,10 @@ def print_table(rows: list[dict], args) -> None:
         layer = "-" if row["layer"] is None else f"{row['layer']:.1f}/{row['ref_layer']:.1f}"
         print(f"{row['effect']:<21} {row['scene']:<29} {row['case']:<8} {row['planner']:<8} {row['compared']:<10} "
               f"{row['ref_ms']:>8.0f} {row['ms']:>8.0f} {saved:>5.0f}% {row['eps_g']:>7.2f} "
-              f"{_cell(row['view_eps_g']):>8} {layer:>8} {row['body']:>6.2f}  {row['modes']}")
-    print("layer %: compared / full; ε_c: GAPS collision rate of the compared run, last frame")
+              f"{_cell(row['view_eps_g']):>8} {layer:>11} {_cell(row['kept'], 0):>5} {row['body']:>6.2f}"
+              f"  {row['modes']}")
+    print("layer %: compared / full; kept: outer vertices the full run's joint solve kept outside the inner "
+          "garment, mean per frame; ε_c: GAPS collision rate of the compared run, last frame")
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -333,7 +361,7 @@ def plot(rows: list[dict], path: Path) -> None:
     figure, (time_axis, error_axis) = plt.subplots(1, 2, figsize=(14, 0.55 * len(rows) + 2), sharey=True)
     time_axis.barh(positions - 0.2, [row["ref_ms"] for row in rows], 0.4, label="effect on (full)")
     time_axis.barh(positions + 0.2, [row["ms"] for row in rows], 0.4, label="planned (absent) / forced off (matters)")
-    time_axis.set_xlabel("ms per frame (garment updates)")
+    time_axis.set_xlabel("CPU ms per frame (stepper step)")
     time_axis.set_yticks(positions, labels, fontsize=7)
     time_axis.invert_yaxis()
     time_axis.legend(fontsize=7)

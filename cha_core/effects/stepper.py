@@ -49,12 +49,15 @@ class FrameResult:
     """One planned frame: garment positions (V, 3) float64 by name, the plan, per-garment
     wall time (ms) and solver stats of the simulated garments (garments planned with separation
     share the LayeredClothSolver step's totals: iterations, worst residual, convergence and time;
-    their gradient_norm and energy are NaN, the joint potential is not split by garment)."""
+    their gradient_norm and energy are NaN, the joint potential is not split by garment);
+    kept_vertices: {(outer, inner): outer vertices the joint solver kept outside the inner
+    garment this frame} for every separation pair solved jointly (0: the term did not engage)."""
 
     positions: dict[str, np.ndarray]
     plan: FramePlan
     ms: dict[str, float]
     stats: dict[str, StepStats] = field(default_factory=dict)
+    kept_vertices: dict[tuple[str, str], int] = field(default_factory=dict)
 
 
 class PlannedStepper:
@@ -159,7 +162,7 @@ class PlannedStepper:
         body_next = np.asarray(body_next, np.float64)
         plan = self.plan(body_next, skinned_next, camera)
         surface = SurfaceQuery(body_next, self.body_faces)
-        positions, ms, stats = {}, {}, {}
+        positions, ms, stats, kept = {}, {}, {}, {}
         margin = self.config.projection_margin_m
         dtype = self.solver_config.dtype
         simulated = [name for name, garment_plan in plan.garments.items() if garment_plan.mode == "simulate"]
@@ -187,8 +190,8 @@ class PlannedStepper:
                                       if inner not in group}))
             budget = plan.garments[group[0]]
             if pairs:
-                self._simulate_jointly(group, pairs, kinematic, budget.max_iterations, budget.tolerance, body_next,
-                                       positions, stats)
+                kept.update(self._simulate_jointly(group, pairs, kinematic, budget.max_iterations,
+                                                   budget.tolerance, body_next, positions, stats))
             else:
                 self._simulate(group[0], kinematic, budget.max_iterations, budget.tolerance, body_next, positions,
                                stats)
@@ -201,7 +204,7 @@ class PlannedStepper:
         positions = {name: positions[name] for name in plan.garments}
         self._body_frames = (self._body_frames + [body_next])[-2:]
         self._skinned = {name: np.asarray(skinned_next[name], np.float64) for name in self.garments}
-        return FrameResult(positions, plan, ms, stats)
+        return FrameResult(positions, plan, ms, stats, kept)
 
     def _measure_drape(self, name: str, simulated: np.ndarray, carried: np.ndarray, body_next: np.ndarray,
                        surface: SurfaceQuery) -> None:
@@ -236,7 +239,9 @@ class PlannedStepper:
 
     def _simulate_jointly(self, group: tuple[str, ...], pairs: tuple[LayerPair, ...], kinematic: tuple[str, ...],
                           max_iterations: int, tolerance: float, body_next: np.ndarray,
-                          positions: dict[str, np.ndarray], stats: dict[str, StepStats]) -> None:
+                          positions: dict[str, np.ndarray], stats: dict[str, StepStats]
+                          ) -> dict[tuple[str, str], int]:
+        """One LayeredClothSolver step of `group`; returns its kept vertices per (outer, inner) pair."""
         config = replace(self.solver_config, max_iterations=max_iterations, tolerance=tolerance)
         for name in group:
             self.solvers[name].config = config
@@ -254,6 +259,7 @@ class PlannedStepper:
             stats[name] = StepStats(joint.iterations, joint.residual, float("nan"), float("nan"), joint.ms,
                                     joint.converged, joint.contact_rounds, joint.line_search_failures,
                                     joint.min_signed_distance[name])
+        return dict(joint.kept_vertices)
 
 
 def _layer_groups(plan: FramePlan, simulated: list[str]) -> list[tuple[tuple[str, ...], tuple[LayerPair, ...]]]:
