@@ -1,15 +1,16 @@
 """Reference implicit solver: exact free fall, convergence to the stated tolerance, Newton and
-L-BFGS agreement, contact with a sphere, previous-frame correspondence, and a T-shirt from
-cha_core.garments settling on the anny body."""
+L-BFGS agreement, contact with a sphere, previous-frame correspondence, body stages for a fast
+limb, and a T-shirt from cha_core.garments settling on the anny body."""
 import os
 
 import numpy as np
 import pytest
+import torch
 
 from cha_core.garments import MATERIAL_PRESETS
 from cha_core.metrics import collision_rate_gaps, frame_energy, max_penetration_depth
 from cha_core.physics import ClothParameters, ClothSolver, ClothState, ClothTopology, SolverConfig
-from cha_core.physics.scenes import grid_cloth, sphere_body
+from cha_core.physics.scenes import capsule_body, grid_cloth, sphere_body
 from cha_core.physics.solver import _factorise, _GarmentSystem, positive_definite_factor
 
 FAR_BODY = sphere_body(0.05, centre=(0.0, 10.0, 0.0), subdivisions=1)
@@ -87,6 +88,66 @@ def test_bad_config_and_inputs_are_rejected():
     solver = ClothSolver(topology, MATERIAL_PRESETS["cotton"])
     with pytest.raises(ValueError, match="shape"):
         solver.step(ClothState.at_rest(vertices[:4]), *FAR_BODY, 0.1)
+
+
+def sleeve_on_limb(around: int = 24, rings: int = 9, radius: float = 0.04, length: float = 0.16
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """An open cloth tube along z (a sleeve): vertices (around·rings, 3), faces wound outward."""
+    angles = np.linspace(0.0, 2 * np.pi, around, endpoint=False)
+    vertices = np.array([[radius * np.cos(a), radius * np.sin(a), z]
+                         for z in np.linspace(-0.5 * length, 0.5 * length, rings) for a in angles])
+    ring = np.arange(around)
+    first = (np.arange(rings - 1)[:, None] * around + ring).ravel()
+    second = (np.arange(rings - 1)[:, None] * around + (ring + 1) % around).ravel()
+    faces = np.concatenate([np.stack([first, second, second + around], 1),
+                            np.stack([first, second + around, first + around], 1)])
+    return vertices, faces
+
+
+def arm(x: float, radius: float = 0.03):
+    return capsule_body(np.array([x, 0.0, -0.2]), np.array([x, 0.0, 0.2]), radius)
+
+
+def sleeve_after_a_fast_swing(max_body_stages: int, swing: float = 0.06):
+    """A sleeve (radius 4 cm) at rest on an arm (radius 3 cm), then the arm moves `swing` m
+    sideways in one 1/30 s frame (1.8 m/s for 6 cm): the sleeve state and the second step's stats."""
+    vertices, faces = sleeve_on_limb()
+    solver = ClothSolver(ClothTopology.from_mesh(vertices, faces), MATERIAL_PRESETS["cotton"],
+                         SolverConfig(tolerance=1e-2, max_iterations=200, max_body_stages=max_body_stages))
+    state, _ = solver.step(ClothState.at_rest(vertices), *arm(0.0), 1 / 30)
+    return solver.step(state, *arm(swing), 1 / 30)
+
+
+def test_a_fast_arm_stays_inside_its_sleeve():
+    """Without body stages the sleeve's front wall starts inside the moved arm, 2 cm behind its
+    axis: its closest points lie on the arm's back and the wall is pushed out backwards, through
+    the arm (the arm leaves the sleeve; the same tunnelling left 16 mm penetrations in the T-shirt
+    bench). With stages (≤ 2 cm of body travel each) the sleeve is carried along."""
+    swing, margin = 0.06, SolverConfig().collision_margin
+    single, single_stats = sleeve_after_a_fast_swing(max_body_stages=1)
+    assert single_stats.body_stages == 1 and single_stats.converged
+    assert float(single.x_current[:, 0].max()) < swing - 0.02     # the arm's axis is outside the sleeve
+    staged, stats = sleeve_after_a_fast_swing(max_body_stages=16)
+    assert stats.body_stages == 3 and stats.converged
+    x = staged.x_current.numpy()
+    assert x[:, 0].min() < swing - 0.03 and x[:, 0].max() > swing + 0.03   # the sleeve is around the arm
+    assert max_penetration_depth(x, *arm(swing)) == 0.0
+    assert 0.0 < stats.min_signed_distance < 2.5 * margin    # outside, and pressed on by the arm
+    assert np.allclose(staged.body_vertices, arm(swing)[0])
+
+
+def test_a_slow_body_takes_one_stage_and_the_same_path():
+    vertices, faces = grid_cloth(6, 0.3, height=0.155)
+    topology = ClothTopology.from_mesh(vertices, faces)
+    results = []
+    for stages in (1, 16):
+        solver = ClothSolver(topology, MATERIAL_PRESETS["cotton"], SolverConfig(max_body_stages=stages))
+        state = ClothState.at_rest(vertices)
+        for lift in (0.0, 0.01, 0.019):     # the sphere rises 1 cm, then 0.9 cm a frame
+            state, stats = solver.step(state, *sphere_body(0.15, centre=(0.0, lift, 0.0)), 1 / 30)
+            assert stats.body_stages == 1
+        results.append(state.x_current)
+    assert torch.equal(*results)
 
 
 def compressed_sheet_problem(linear_solver: str, dt: float = 1 / 30):

@@ -29,6 +29,13 @@ tolerances above that floor. Methods:
   z = √m x / Δt (the inertia Hessian becomes the identity).
 Contacts are linearised at the start of each contact round and re-found at the solution;
 another round runs while some vertex is still inside the body (up to contact_rounds).
+When the body moves far in one frame (the state carries the body it was solved against), the
+step first follows the body in stages: the body is interpolated from its last position to the
+new one so that no body vertex moves more than body_stage_m per stage, and each stage is
+minimised (to round_tolerance) against contacts found on that stage's body. Without stages a
+vertex that starts deep inside the moved body (a limb sweeping through a sleeve) gets its
+closest point on the far side of a thin part and is pushed through it. The stages only move
+the start: the step still ends with the usual contact rounds on the body at t + dt.
 SolverConfig.terms switches terms of the potential off (cha_core.physics.terms); without
 inertia the Newton matrix keeps M/Δt² as a regulariser, so the minimiser is still the static
 equilibrium's. `step(..., layers=...)` adds separation terms against fixed partner garments
@@ -83,7 +90,10 @@ class SolverConfig:
     correspondence: "nearest" (search the closest body face every contact round) or "previous"
         (keep each vertex's body face from the previous frame and only move the closest point
         on it; the first step, with no previous faces, searches).
-    contact_rounds: contact linearisations per frame (≥ 1).
+    contact_rounds: contact linearisations per frame (≥ 1), after the body stages.
+    body_stage_m: the largest body-vertex travel (m) per body stage (see module docstring); a
+        step whose body moves less than this has one stage, as without staging.
+    max_body_stages: cap on the body stages of one step (1 switches staging off).
     round_tolerance: residual (m/s²) at which a contact round that finds vertices inside the
         body stops early, to relinearise the contacts there; the last round (the reported
         solution) always runs to `tolerance`. Values ≤ tolerance converge every round fully.
@@ -105,6 +115,8 @@ class SolverConfig:
     collision_stiffness: float = DEFAULT_COLLISION_STIFFNESS
     correspondence: str = "nearest"
     contact_rounds: int = 3
+    body_stage_m: float = 0.02
+    max_body_stages: int = 16
     round_tolerance: float = 1.0
     refactor_ratio: float = 0.5
     gravity: tuple[float, float, float] = STANDARD_GRAVITY
@@ -119,6 +131,9 @@ class SolverConfig:
             raise ValueError(f"correspondence must be one of {CORRESPONDENCES}, got {self.correspondence!r}")
         if not self.tolerance > 0 or self.max_iterations < 1 or self.contact_rounds < 1:
             raise ValueError("tolerance must be > 0, max_iterations and contact_rounds >= 1")
+        if not self.body_stage_m > 0 or self.max_body_stages < 1:
+            raise ValueError(f"body_stage_m must be > 0 and max_body_stages >= 1, got {self.body_stage_m}, "
+                             f"{self.max_body_stages}")
         if not self.round_tolerance > 0:
             raise ValueError(f"round_tolerance must be > 0, got {self.round_tolerance}")
         if not 0.0 <= self.refactor_ratio <= 1.0:
@@ -139,11 +154,14 @@ class SolverConfig:
 @dataclass
 class ClothState:
     """Garment state: x_current (V, 3) = x_t and x_previous (V, 3) = x_{t−1} (m);
-    contact_faces (V,) the body faces assigned in the last step (None before the first)."""
+    contact_faces (V,) the body faces assigned in the last step (None before the first);
+    body_vertices (N, 3) the body x_t was solved against (None before the first step: the next
+    step then has a single body stage)."""
 
     x_current: torch.Tensor
     x_previous: torch.Tensor
     contact_faces: np.ndarray | None = None
+    body_vertices: np.ndarray | None = None
 
     @classmethod
     def at_rest(cls, positions: np.ndarray | torch.Tensor, dtype: torch.dtype = torch.float64) -> "ClothState":
@@ -158,8 +176,9 @@ class ClothState:
 
 @dataclass
 class StepStats:
-    """What one step did: total iterations over all contact rounds, the final residual
-    acceleration (m/s²) and gradient ∞-norm (N), the final potential (J), wall time (ms)."""
+    """What one step did: total iterations over all body stages and contact rounds, the final
+    residual acceleration (m/s²) and gradient ∞-norm (N), the final potential (J), wall time
+    (ms), the contact rounds of the last stage and the number of body stages."""
 
     iterations: int
     residual: float
@@ -172,6 +191,7 @@ class StepStats:
     min_signed_distance: float = field(default=float("nan"))
     factorisations: int = 0
     projected_factorisations: int = 0
+    body_stages: int = 1
 
 
 class ClothSolver:
@@ -223,13 +243,23 @@ class ClothSolver:
         """
         started = time.perf_counter()
         config = self.config
-        problem, x, contact = self.prepare(state, body_vertices_next, body_faces, dt, layers, initial_guess)
+        bodies = self.body_stages(state.body_vertices, body_vertices_next)
+        problem, x, contact = self.prepare(state, bodies[0], body_faces, dt, layers, initial_guess)
         self._factorisations = [0, 0]
         minimise = self._newton if config.method == "newton" else self._lbfgs
+        stage_iterations = stage_failures = 0
+        for body in bodies[1:]:
+            x, used, _, failed = minimise(x, problem, max(config.tolerance, config.round_tolerance))
+            stage_iterations, stage_failures = stage_iterations + used, stage_failures + failed
+            contact = body_contacts(x[0].detach().double().numpy(), body, body_faces,
+                                    contact.face if config.correspondence == "previous" else None)
+            problem.contact_points = torch.as_tensor(contact.point, dtype=config.dtype)[None]
+            problem.contact_normals = torch.as_tensor(contact.normal, dtype=config.dtype)[None]
         x, iterations, converged, failures, rounds, contact = self.contact_rounds(
             lambda start, tolerance: minimise(start, problem, tolerance), x, [problem],
             body_vertices_next, body_faces, [contact])
         contact = contact[0]
+        iterations, failures = iterations + stage_iterations, failures + stage_failures
         energy, gradient = self.energy_and_gradient(x, problem)
         residual = self.residual(gradient)
         x_next = x[0].detach()
@@ -237,8 +267,26 @@ class ClothSolver:
             raise FloatingPointError("solver produced non-finite positions")
         stats = StepStats(iterations, residual, float(gradient.abs().max()), float(energy),
                           1e3 * (time.perf_counter() - started), converged and residual <= config.tolerance,
-                          rounds, failures, float(contact.signed_distance.min()), *self._factorisations)
-        return ClothState(x_next, problem.x_current[0].detach(), contact.face), stats
+                          rounds, failures, float(contact.signed_distance.min()), *self._factorisations,
+                          len(bodies))
+        return ClothState(x_next, problem.x_current[0].detach(), contact.face,
+                          np.array(body_vertices_next, np.float64)), stats
+
+    def body_stages(self, body_vertices: np.ndarray | None, body_vertices_next: np.ndarray) -> list[np.ndarray]:
+        """The bodies (N, 3) the step's stages are solved against, ending with body_vertices_next:
+        evenly interpolated from body_vertices (the state's body at t) so that no vertex moves
+        more than config.body_stage_m per stage, at most config.max_body_stages (one stage
+        without a previous body, a changed vertex count or with collision off)."""
+        config = self.config
+        body_next = np.asarray(body_vertices_next, np.float64)
+        check_finite("body_vertices_next", body_next)
+        if (body_vertices is None or not config.terms.collision or config.max_body_stages == 1
+                or np.shape(body_vertices) != body_next.shape):
+            return [body_next]
+        body = np.asarray(body_vertices, np.float64)
+        travel = float(np.linalg.norm(body_next - body, axis=1).max(initial=0.0))
+        count = int(min(config.max_body_stages, max(1, np.ceil(travel / config.body_stage_m))))
+        return [body + (k / count) * (body_next - body) for k in range(1, count)] + [body_next]
 
     def prepare(self, state: ClothState, body_vertices_next: np.ndarray, body_faces: np.ndarray, dt: float,
                 layers: Sequence[LayerTerm] = (), initial_guess: torch.Tensor | None = None
