@@ -40,6 +40,15 @@ def pipeline_run(tmp_path_factory):
     return out, messages, result.stdout
 
 
+@pytest.fixture(scope="module")
+def accuracy(pipeline_run):
+    """The built avatar against the bag's ground truth (cha_ros.accuracy, as `cha demo` prints it)."""
+    from cha_ros.accuracy import avatar_accuracy
+
+    out, _, _ = pipeline_run
+    return avatar_accuracy(out / "session", DEMO_BAG)
+
+
 def test_keyframes_and_one_canonical_mesh_around_the_clothed_body(pipeline_run):
     from cha_core.avatar import load_avatar
     from cha_ros.conversions import mesh_from_msg
@@ -70,10 +79,9 @@ def test_segmenter_finds_the_tshirt_and_pants(pipeline_run):
     assert trimesh.Trimesh(segmented.body.vertices, segmented.body.faces, process=False).is_watertight
 
 
-def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(pipeline_run):
+def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(pipeline_run, accuracy):
     from cha_core.avatar import load_avatar
     from cha_core.garments.geometry import SurfaceQuery
-    from cha_ros.accuracy import avatar_accuracy
     from cha_ros.conversions import avatar_from_msg
 
     out, messages, _ = pipeline_run
@@ -86,19 +94,17 @@ def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(
     for garment in avatar.garments:
         assert len(garment.mesh.vertices) <= 3000
         assert body.signed_distance(garment.mesh.vertices.astype(np.float64)).min() > 0.0, garment.name
-    accuracy = avatar_accuracy(out / "session", DEMO_BAG)
     # measured on bags/demo: pants 8.7 mm, T-shirt 10.3 mm mean from the true garments
     assert set(accuracy.canonical_mm) == {"pants", "tshirt"}
     assert all(mean < 20.0 for mean, _ in accuracy.canonical_mm.values()), accuracy.table()
 
 
-def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeline_run):
+def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeline_run, accuracy):
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    from cha_ros.accuracy import avatar_accuracy
     from cha_ros.conversions import avatar_frame_vertices, avatar_from_msg, stamp_to_ns
 
-    out, messages, _ = pipeline_run
+    _, messages, _ = pipeline_run
     avatar = avatar_from_msg(messages["/avatar"][-1])
     frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m) for m in messages["/avatar_frame"]}
     images = len(messages["/camera/camera_info"]) // 2   # two passes
@@ -111,7 +117,7 @@ def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeli
     for body, garments in frames.values():
         assert body.shape == avatar.body.vertices.shape and np.isfinite(body).all()
         assert all(np.isfinite(garment).all() for garment in garments)
-    animated = [value for _, value in avatar_accuracy(out / "session", DEMO_BAG).animated_mm]
+    animated = [value for _, value in accuracy.animated_mm]
     assert len(animated) >= 3   # ground truth is every 5th frame; newest-only drops frames under load
     # measured 9 mm on the first frame growing to 40-70 mm: the shipped network drifts (issue #5)
     assert np.median(animated) < 60.0, f"animated garments {np.median(animated):.1f} mm from the true ones"

@@ -30,7 +30,8 @@ from scipy.spatial.transform import Rotation
 
 from cha_core.cloth.classify import (ClassifyConfig, KeyframeView, label_vertices, one_hot_probabilities,
                                      pose_into_keyframes, vertex_class_scores)
-from cha_core.cloth.segmentation import CLASS_COUNT, DEFAULT_WEIGHTS, Segmenter, confusion_matrix, segmentation_scores
+from cha_core.cloth.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, Segmenter, confusion_matrix, projected_box,
+                                         segmentation_scores)
 from cha_core.data.frames import orbit_cameras, sample_poses
 from cha_core.data.sets import item_seed
 from cha_core.data.subjects import make_subject
@@ -94,13 +95,6 @@ def choose_keyframes(frames: list[BenchFrame], count: int) -> list[int]:
     return sorted(int(position) for position in choice.positions)
 
 
-def person_box(vertices: np.ndarray, camera: Camera) -> tuple[float, float, float, float]:
-    """Pixel box of the projected posed mesh (the body model's projection plays the detector)."""
-    pixels, _ = camera.project(vertices)
-    pixels = pixels[np.all(np.isfinite(pixels), axis=1)]
-    return (*pixels.min(axis=0), *pixels.max(axis=0))
-
-
 def projected_confusions(renderer: Renderer, subject: BenchSubject, labels: np.ndarray) -> np.ndarray:
     """(frames, C, C) confusion of the labelled mesh rendered into each frame against its label map."""
     confusions = []
@@ -142,7 +136,7 @@ def run_bench(subjects: int, poses: int, views: int, resolution: int, keyframe_c
             subject = render_bench_subject(renderer, index, poses, views, resolution)
             outfits.append("+".join(subject.outfit))
             started = time.perf_counter()
-            boxes = [person_box(subject.posed[frame.pose], frame.camera) for frame in subject.frames]
+            boxes = [projected_box(subject.posed[frame.pose], frame.camera) for frame in subject.frames]
             network = segmenter.predict_batch([frame.rgb for frame in subject.frames], boxes)
             per_image_ms = 1e3 * (time.perf_counter() - started) / len(subject.frames)
             for frame, probabilities in zip(subject.frames, network):

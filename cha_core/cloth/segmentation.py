@@ -106,6 +106,16 @@ def parameter_count(model: nn.Module) -> int:
 # crops: square boxes <-> network input (torch affine grids, align_corners=False)
 
 
+def projected_box(vertices: np.ndarray, camera) -> tuple[float, float, float, float] | None:
+    """Pixel box (x0, y0, x1, y1) of the vertices (N, 3) that project in front of the camera (a
+    cha_core.render Camera), the person box Segmenter.predict crops around; None if none does."""
+    pixels, _ = camera.project(vertices)
+    pixels = pixels[np.all(np.isfinite(pixels), axis=1)]
+    if len(pixels) == 0:
+        return None
+    return (*pixels.min(axis=0), *pixels.max(axis=0))
+
+
 def square_box(box: tuple[float, float, float, float] | None, width: int, height: int,
                margin: float = 1.0) -> tuple[float, float, float]:
     """(centre x, centre y, side) of the square crop around a pixel box (x0, y0, x1, y1),

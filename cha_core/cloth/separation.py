@@ -23,7 +23,7 @@ shorts. The type sets the layer (cha_core.garments GARMENT_LAYERS) and the mater
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from cha_core.body.smplx_layout import SmplxParams
 from cha_core.cloth.classify import (ClassifyConfig, GarmentRegion, KeyframeView, garment_regions, label_vertices,
                                      pose_into_keyframes, skin_canonical_mesh, vertex_class_scores)
 from cha_core.cloth.inner_body import InnerBodyConfig, build_inner_body
-from cha_core.cloth.segmentation import Segmenter
+from cha_core.cloth.segmentation import Segmenter, projected_box
 from cha_core.data.subjects import TYPICAL_PRESETS
 from cha_core.garments import GarmentBody, transfer_skin_weights
 from cha_core.garments.geometry import boundary_loops, vertex_normals
@@ -101,10 +101,9 @@ class SeparationResult:
 def garment_type_of(region: GarmentRegion, body: GarmentBody, config: SeparationConfig = SeparationConfig()) -> str:
     """The garment type (cha_core.garments GARMENT_TYPES) of a garment region, from the body
     parts it covers (module docstring)."""
-    vertices = np.asarray(region.mesh.vertices, np.float64)
-    _, nearest = body.vertex_tree.query(vertices)
     if region.class_name == "dress":
         return "dress"
+    _, nearest = body.vertex_tree.query(np.asarray(region.mesh.vertices, np.float64))
     if region.class_name == "upper_garment":
         on_arm = body.group_weight["arm"][nearest] > 0.5
         reach = float(body.arm_coord[nearest][on_arm].max()) if on_arm.any() else 0.0
@@ -133,15 +132,6 @@ def keyframes_from_arrays(images: np.ndarray, cameras: list[Camera], global_orie
             for rgb, camera, orient, pose, offset in zip(images, cameras, global_orient, body_pose, transl)]
 
 
-def _projected_box(vertices: np.ndarray, camera: Camera) -> tuple[float, float, float, float] | None:
-    """Pixel box (x0, y0, x1, y1) of the vertices in front of the camera, or None if none is."""
-    pixels, _ = camera.project(vertices)
-    pixels = pixels[np.all(np.isfinite(pixels), axis=1)]
-    if len(pixels) == 0:
-        return None
-    return (*pixels.min(axis=0), *pixels.max(axis=0))
-
-
 def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarray, keyframes: list[Keyframe],
                       segmenter: Segmenter, renderer: Renderer | None = None,
                       config: SeparationConfig = SeparationConfig()) -> SeparationResult:
@@ -164,9 +154,7 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
     for keyframe in keyframes:
         keyframe.validate()
     vertices, faces = np.asarray(vertices, np.float32), np.asarray(faces, np.int64)
-    body_only = Avatar(avatar_id=body_avatar.avatar_id, skeleton=body_avatar.skeleton, body=body_avatar.body,
-                       body_model=body_avatar.body_model, shape_names=list(body_avatar.shape_names),
-                       shape_values=np.asarray(body_avatar.shape_values), canonical_pose=body_avatar.canonical_pose)
+    body_only = replace(body_avatar, garments=[])
     body_only.validate()
     seconds: dict[str, float] = {}
     started = time.perf_counter()
@@ -175,7 +163,7 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
     seconds["skin"] = time.perf_counter() - started
 
     started = time.perf_counter()
-    boxes = [_projected_box(points, keyframe.camera) for points, keyframe in zip(posed, keyframes)]
+    boxes = [projected_box(points, keyframe.camera) for points, keyframe in zip(posed, keyframes)]
     probabilities = segmenter.predict_batch([keyframe.rgb for keyframe in keyframes], boxes)
     seconds["segment"] = time.perf_counter() - started
 
@@ -207,9 +195,6 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
         garments.append(garment_with_material(garment_type, garment_type, mesh, material))
     seconds["garments"] = time.perf_counter() - started
 
-    avatar = Avatar(avatar_id=body_avatar.avatar_id, skeleton=body_avatar.skeleton, body=inner,
-                    garments=sorted(garments, key=lambda garment: garment.layer), body_model=body_avatar.body_model,
-                    shape_names=list(body_avatar.shape_names), shape_values=np.asarray(body_avatar.shape_values),
-                    canonical_pose=body_avatar.canonical_pose, version=body_avatar.version)
+    avatar = replace(body_only, body=inner, garments=sorted(garments, key=lambda garment: garment.layer))
     avatar.validate()
     return SeparationResult(avatar, labels, regions, seconds)
