@@ -255,10 +255,10 @@ def test_bench_metrics_on_concentric_spheres():
     vertices, faces = _sphere(0.3, centre=(0.0, 1.0, 0.0))
     larger, _ = _sphere(0.31, centre=(0.0, 1.0, 0.0))
     truth = ClothedSurface(vertices, faces)
-    rng = np.random.default_rng(0)
     with Renderer() as renderer:
-        same = evaluate_mesh(renderer, vertices, faces, truth, rng)
-        offset = evaluate_mesh(renderer, larger, faces, truth, rng)
+        same = evaluate_mesh(renderer, vertices, faces, truth, seed=0)
+        offset = evaluate_mesh(renderer, larger, faces, truth, seed=0)
+        assert evaluate_mesh(renderer, larger, faces, truth, seed=0) == offset
     assert same["p2s_cm"] < 1e-6 and same["chamfer_cm"] < 1e-6 and same["normal"] == 0.0
     # 1 cm larger everywhere; the facets make the distance a little under 1 cm in places
     assert offset["p2s_cm"] == pytest.approx(1.0, abs=0.1) and offset["chamfer_cm"] == pytest.approx(1.0, abs=0.1)

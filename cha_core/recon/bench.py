@@ -48,7 +48,9 @@ from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, ReconstructedMesh
 from cha_core.recon.surface import ExtractionConfig
 from cha_core.render import Mesh, Renderer, orbit_camera
 
-METRIC_SAMPLES = 1000
+# ICON's P2S / Chamfer estimate each mean distance from 1,000 samples; their sampling noise alone
+# is ±0.05 cm on a subject here, so the bench uses 10,000 (the same means, ±0.015 cm).
+METRIC_SAMPLES = 10_000
 NORMAL_VIEWS_RAD = (0.0, 0.5 * np.pi, np.pi, 1.5 * np.pi)
 
 
@@ -107,8 +109,10 @@ def save_comparison(renderer: Renderer, meshes: dict[str, tuple[np.ndarray, np.n
 
 
 def evaluate_mesh(renderer: Renderer, vertices: np.ndarray, faces: np.ndarray, truth: ClothedSurface,
-                  rng: np.random.Generator) -> dict[str, float]:
-    """P2S (cm), Chamfer (cm) and normal error of a mesh against a ground-truth surface."""
+                  seed: int) -> dict[str, float]:
+    """P2S (cm), Chamfer (cm) and normal error of a mesh against a ground-truth surface; the
+    surface samples come from `seed`, so rows scored with one seed share their ground-truth points."""
+    rng = np.random.default_rng(seed)
     truth_points, _ = truth.sample(rng, METRIC_SAMPLES)
     p2s = float(mesh_distance(truth_points, vertices, faces).mean())
     predicted = ClothedSurface(vertices, faces)
@@ -307,16 +311,15 @@ def synthetic_rows(args, renderer: Renderer, reconstructors: dict[str, Reconstru
         body = BodyPrior(arrays["body_vertices"], arrays["body_faces"], arrays["skin_bones"],
                          arrays["skin_weights"], arrays["skinning"].shape[1])
         poses, views = arrays["rgb"].shape[:2]
-        rng = np.random.default_rng(subject)
         totals.setdefault(("body only", 0), []).append(
-            {**evaluate_mesh(renderer, body.vertices, body.faces, truth, rng), "seconds": 0.0})
+            {**evaluate_mesh(renderer, body.vertices, body.faces, truth, subject), "seconds": 0.0})
 
         def run(method: str, count: int, resolution: int) -> tuple[dict, ReconstructedMesh]:
             choice = frame_choice(count, poses, views)
             frames = cache.keyframes(subject, choice)
             normal_seconds = normals.fill((cache.names[subject], tuple(choice)), frames)
             mesh, timing = _reconstruct(reconstructors[method], frames, body, resolution, normal_seconds)
-            result = {**evaluate_mesh(renderer, mesh.vertices, mesh.faces, truth, rng), **timing}
+            result = {**evaluate_mesh(renderer, mesh.vertices, mesh.faces, truth, subject), **timing}
             _report(f"subject {subject}", method, count, resolution, result)
             return result, mesh
 
@@ -350,11 +353,9 @@ def samba_rows(args, renderer: Renderer, reconstructors: dict[str, Reconstructor
     views = render_views(renderer, fit, pool, args.samba_views, 256, directory=directory)
     body = BodyPrior.from_avatar(fit.avatar)
     truths = [ClothedSurface(*load_samba(frame, directory)) for frame in pool]
-    rng = np.random.default_rng(0)
-
     def evaluate_posed(vertices: np.ndarray, faces: np.ndarray, bones: np.ndarray, weights: np.ndarray) -> dict:
         results = [evaluate_mesh(renderer, pose_sparse(vertices, bones, weights, fit.skinning[index]), faces, truth,
-                                 rng) for index, truth in enumerate(truths)]
+                                 index) for index, truth in enumerate(truths)]
         return {key: float(np.mean([result[key] for result in results])) for key in results[0]}
 
     totals: dict[tuple, list[dict]] = {("body only", 0): [{**evaluate_posed(
