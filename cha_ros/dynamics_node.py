@@ -54,6 +54,8 @@ class DynamicsNode(Node):
                                        "a garment straying this far from its skinned pose restarts, m"),
             "effects_file": _repo_path(declare(self, "effects_file", "config/effects.yaml",
                                                "effects planner settings (EffectsConfig YAML), relative to the repo")),
+            "garment_threads": declare(self, "garment_threads", 1,
+                                       "simulated garments the network steps at once, each on its own thread"),
         }
         defaults = GlobalOptConfig()
         for item in fields(GlobalOptConfig):

@@ -9,7 +9,7 @@ import torch
 
 from cha_core.dynamics import ClothDynamics, ClothDynamicsNet, FeatureConfig, LevelConfig, ModelConfig
 from cha_core.dynamics.features import BodyFrame
-from cha_core.dynamics.graph import StrainLimiter, body_proximity, push_out_of_body
+from cha_core.dynamics.graph import StrainLimiter, body_proximity, push_out_of_body, tether_to_anchor
 from cha_core.dynamics.inference import DEFAULT_CHECKPOINT, Projection
 from cha_core.dynamics.loss import clipped_collision_energy
 from cha_core.dynamics.sequences import HELD_OUT_CLIPS, HELD_OUT_SEED_START, clear_of_body
@@ -19,6 +19,16 @@ from cha_core.physics.scenes import grid_cloth, sphere_body
 
 torch.set_num_threads(1)
 DT = 1.0 / 30.0
+
+
+def _has_clip(name: str) -> bool:
+    from cha_core.body.motion.library import clip_sources
+
+    return name in clip_sources()
+
+
+needs_cmu_clip = pytest.mark.skipif(not _has_clip("cmu_131_01"),
+                                    reason="the CMU clip cmu_131_01 comes from ../shared/data, not found")
 
 
 def damaged_cloth() -> np.ndarray:
@@ -133,6 +143,7 @@ def test_shipped_checkpoint_records_how_it_was_made():
 
 
 @pytest.mark.slow
+@needs_cmu_clip
 def test_shipped_checkpoint_rollout_on_a_held_out_clip_and_body():
     from cha_core.dynamics.evaluate import evaluate_rollout
     from cha_core.dynamics.sequences import build_sequences, held_out_recipe
@@ -147,7 +158,57 @@ def test_shipped_checkpoint_rollout_on_a_held_out_clip_and_body():
     assert network.collision_hood_percent < 5.0  # mostly outside the body (1 mm, exact surface)
     assert network.max_penetration_m < 0.03
     assert network.strain_p50 < 0.5  # not torn apart: half the triangles stretched < 50 %
-    assert skinning.finite
+    # tethered to the skinned shirt (3 cm + its gap): it cannot slide off (untethered it was 0.2-0.4 m off by frame 60)
+    assert network.drift_mm < 60.0 and network.end_drift_mm < 60.0
+    assert skinning.finite and skinning.drift_mm == 0.0
+
+
+@needs_cmu_clip
+def test_tether_moves_only_vertices_beyond_their_radius_onto_it():
+    anchors = np.zeros((4, 3))
+    points = np.array([[0.01, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.0], [0.0, -0.04, 0.03]])
+    radius = np.array([0.02, 0.05, 0.0, 0.05])
+    tethered = tether_to_anchor(points, anchors, radius)
+    np.testing.assert_array_equal(tethered[[0, 2, 3]], points[[0, 2, 3]])  # within reach (or on the anchor)
+    np.testing.assert_allclose(tethered[1], [0.0, 0.05, 0.0])
+    assert np.all(np.isfinite(tether_to_anchor(points, points, np.zeros(4))))
+
+
+def test_tether_keeps_a_garment_on_a_body_that_slides_away():
+    """A cloth resting on a sphere that moves off sideways 2 cm per frame: frictionless physics
+    leaves it behind; tethered to the cloth carried along (its skinned pose) it stays within reach."""
+    sphere, faces = sphere_body(0.15, subdivisions=3)
+    rest, _ = grid_cloth(10, 0.14, 0.0)
+    rest[:, 1] = np.sqrt(np.maximum(0.156**2 - rest[:, 0] ** 2 - rest[:, 2] ** 2, 0.0))
+    shift = np.array([0.02, 0.0, 0.0])
+    ends = {}
+    for name, projection in (("free", Projection(tether_slack=0.0)), ("tethered", Projection(tether_slack=0.03))):
+        dynamics = ClothDynamics(projection=projection)
+        state = dynamics.start(rest, MATERIAL_PRESETS["cotton"], rest, sphere, faces, DT)
+        for frame in range(1, 16):
+            x = dynamics.step(state, sphere + frame * shift, anchor=rest + frame * shift)
+        ends[name] = np.linalg.norm(x - (rest + 15 * shift), axis=1)
+        assert np.all(np.isfinite(x))
+    assert ends["free"].mean() > 0.05  # left behind: 30 cm of motion, the cloth 5+ cm behind
+    assert ends["tethered"].max() <= 0.03 + 0.006 + 0.005  # slack + the start gap (3-6 mm) + the collision push
+
+
+def test_garments_on_threads_step_exactly_as_one_after_the_other():
+    sphere, faces = sphere_body(0.15, subdivisions=3)
+    rest, _ = grid_cloth(14, 0.3, 0.16)
+    garments = [rest, rest[::2] + [0.0, 0.02, 0.0], rest + [0.0, 0.05, 0.0]]
+    results = []
+    for threads in (1, 3):
+        dynamics = ClothDynamics(garment_threads=threads)
+        states = [dynamics.start(garment, MATERIAL_PRESETS["cotton"], garment, sphere, faces, DT) for garment in garments]
+        for frame in range(1, 4):
+            stepped = dynamics.step_garments(states, dynamics.prepare_body(sphere + [0.0, 0.01 * frame, 0.0], faces))
+        results.append(stepped)
+        assert all(state.frame == 3 and state.last_timing["network"] > 0 for state in states)
+    for serial, threaded in zip(*results):
+        np.testing.assert_array_equal(serial, threaded)
+    with pytest.raises(ValueError, match="garment_threads"):
+        ClothDynamics(garment_threads=0)
 
 
 def test_speed_timing_of_tshirt_and_pants_at_a_vertex_count():
@@ -159,6 +220,8 @@ def test_speed_timing_of_tshirt_and_pants_at_a_vertex_count():
         assert all(skinned.shape == (6, len(rest), 3) for rest, skinned in zip(motion.rest, motion.skinned))
         assert all(np.all(np.isfinite(skinned)) for skinned in motion.skinned)
     report = time_dynamics(ClothDynamics(), motion, threads=1, warmup=1)
-    assert report.vertices == 10000 and report.frames == 3
-    parts = report.body_ms + report.features_ms + report.network_ms + report.other_ms
-    assert report.ms_per_frame > 0 and parts == pytest.approx(report.ms_per_frame, rel=1e-6)
+    assert report.vertices == 10000 and report.frames == 3 and report.garment_threads == 1
+    parts = report.body_ms + report.features_ms + report.network_ms + report.projection_ms
+    assert 0.8 * report.ms_per_frame < parts <= report.ms_per_frame  # one after the other: the parts add up
+    threaded = time_dynamics(ClothDynamics(garment_threads=2), motion, threads=1, warmup=1)
+    assert threaded.garment_threads == 2 and threaded.ms_per_frame > 0

@@ -198,9 +198,9 @@ def test_input_frame_with_y_down_simulates_with_gravity_down():
 class RecordingDynamics(ClothDynamics):
     """The tiny network, recording the height of the head above the feet in every body it steps against."""
 
-    def step(self, state, body_next):
+    def step(self, state, body_next, anchor=None):
         self.head_above_feet.append(float(body_next.vertices[self.head, 1] - body_next.vertices[self.foot, 1]))
-        return super().step(state, body_next)
+        return super().step(state, body_next, anchor)
 
 
 @pytest.mark.slow

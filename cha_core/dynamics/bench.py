@@ -43,6 +43,7 @@ from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig
 from cha_core.dynamics.global_opt import GlobalOptConfig, GlobalOptimizer
 from cha_core.dynamics.inference import ClothDynamics
 from cha_core.dynamics.model import LevelConfig, ModelConfig
+from cha_core.dynamics.train import TrainConfig
 from cha_core.garments import GarmentSize
 from cha_core.metrics import signed_distances
 from cha_core.physics import ClothSolver, ClothState, ClothTopology, SolverConfig
@@ -80,7 +81,7 @@ class BenchConfig:
     shapes: tuple[tuple[str, tuple[tuple[str, float], ...]], ...] = (
         ("heavy", (("weight", 1.0), ("muscle", 0.2))), ("slim tall", (("weight", 0.0), ("height", 1.0))))
     speed_budgets: tuple[int, ...] = (2000, 4000, 8000, 16000)
-    speed_frames: int = 6
+    speed_frames: int = 12
     snug: PoseMLPConfig = PoseMLPConfig(steps=400, minutes=0.75)
     snug_frames: int = 40
     graph_steps: int = 600
@@ -284,7 +285,7 @@ class Cache:
         """The reference rollout (T, V, 3) of a garment and its ms/frame (measured when it was computed)."""
         scene = case.scene
         key = _digest(scene.rest_vertices, scene.faces, scene.initial_positions, case.previous, scene.body_vertices,
-                      asdict(scene.material), describe(config), scene.dt)
+                      asdict(scene.material), repr(config), scene.dt)
         path = None if self.folder is None else self.folder / f"reference_{key}.npz"
         steps = 1e-3 * (scene.frame_count - 1)
         if path is not None and path.exists():
@@ -327,7 +328,8 @@ def rollout_network(dynamics: ClothDynamics, outfit: OutfitCase, garment_types: 
                     optimizer: GlobalOptimizer | None = None, topology: bool = False, frames: int | None = None
                     ) -> Rollout:
     """Step the garments together frame by frame (one BodyFrame per frame shared by all garments);
-    with an optimizer, its refined positions replace the network's x_{t+1} in the state."""
+    with an optimizer, its refined positions replace the network's x_{t+1} in the state. ms/frame
+    leaves out the first step, which builds the graph caches (set-up, like newton's precompute)."""
     cases = [outfit.garment(name) for name in garment_types]
     total = outfit.body_vertices.shape[0] if frames is None else min(frames, outfit.body_vertices.shape[0])
     states = []
@@ -342,7 +344,8 @@ def rollout_network(dynamics: ClothDynamics, outfit: OutfitCase, garment_types: 
     for frame in range(1, total):
         started = time.perf_counter()
         body = BodyFrame(outfit.body_vertices[frame], surface)
-        predicted = {case.garment_type: dynamics.step(state, body) for case, state in zip(cases, states)}
+        anchors = [case.skinned[frame] for case in cases]
+        predicted = dict(zip((case.garment_type for case in cases), dynamics.step_garments(states, body, anchors)))
         if optimizer is not None:
             optimiser_started = time.perf_counter()
             history = {name: out[name][::-1][:3] for name in predicted}
@@ -351,11 +354,13 @@ def rollout_network(dynamics: ClothDynamics, outfit: OutfitCase, garment_types: 
             for case, state in zip(cases, states):
                 state.x_current = np.ascontiguousarray(result.positions[case.garment_type], np.float32)
                 predicted[case.garment_type] = state.x_current
-            optimiser_elapsed += time.perf_counter() - optimiser_started
-        elapsed += time.perf_counter() - started
+            if frame > 1:
+                optimiser_elapsed += time.perf_counter() - optimiser_started
+        if frame > 1:
+            elapsed += time.perf_counter() - started
         for name, positions in predicted.items():
             out[name].append(np.asarray(positions, np.float32))
-    steps = max(total - 1, 1)
+    steps = max(total - 2, 1)
     return Rollout({name: np.stack(values).astype(np.float64) for name, values in out.items()},
                    1e3 * elapsed / steps, 1e3 * optimiser_elapsed / steps)
 
@@ -397,11 +402,11 @@ def newton_rollout(outfit: OutfitCase, garment_types: list[str], frames: int | N
     return Rollout(positions, ms)
 
 
-def load_dynamics(checkpoint: dict, **feature_overrides) -> ClothDynamics:
+def load_dynamics(checkpoint: dict, garment_threads: int = 1, **feature_overrides) -> ClothDynamics:
     """ClothDynamics of a checkpoint dict with some FeatureConfig fields replaced."""
-    if not feature_overrides:
-        return ClothDynamics(checkpoint)
-    return ClothDynamics({**checkpoint, "feature_config": {**checkpoint["feature_config"], **feature_overrides}})
+    if feature_overrides:
+        checkpoint = {**checkpoint, "feature_config": {**checkpoint["feature_config"], **feature_overrides}}
+    return ClothDynamics(checkpoint, garment_threads=garment_threads)
 
 
 # ---------------------------------------------------------------- scoring and tables
@@ -536,7 +541,7 @@ class DynamicsBench:
     """Builds the held-out cases, trains the baselines and fills the tables (see module docstring)."""
 
     def __init__(self, checkpoint: dict, config: BenchConfig, cache: Cache, newton: bool, progress: bool = True,
-                 log=print):
+                 log=print, garment_threads: int = 1):
         from cha_core.body.anny_backend import AnnyBody
         from cha_core.body.motion.library import list_clips
 
@@ -545,7 +550,7 @@ class DynamicsBench:
             checkpoint, config, cache, newton, progress, log)
         self.held_out = held_out_split(checkpoint, list_clips())
         self.anny = AnnyBody()
-        self.ours = load_dynamics(checkpoint)
+        self.ours = load_dynamics(checkpoint, garment_threads)
         self.outfits = self._table_outfits()
         self._references: dict[str, np.ndarray] = {}
         self._reference_ms: dict[str, float] = {}
@@ -596,8 +601,8 @@ class DynamicsBench:
             return train_graph_model(self.training_sequences(), model_config, feature_config, config.graph_steps,
                                      minutes, topology, progress=self.progress)
 
-        key = (label, asdict(model_config), asdict(feature_config), topology, config.graph_steps, minutes,
-               config.training_frames, (self.checkpoint.get("recipe") or [])[: config.training_sequences])
+        key = (label, asdict(model_config), asdict(feature_config), asdict(TrainConfig()), topology, config.graph_steps,
+               minutes, config.training_frames, (self.checkpoint.get("recipe") or [])[: config.training_sequences])
         return self.cache.model("graph", key, train)
 
     def snug(self, outfit: OutfitCase, garment_type: str) -> PoseMLPBaseline:
@@ -813,7 +818,7 @@ def report(bench: DynamicsBench, out: Path, checkpoint_name: str = "") -> dict:
           f"{', '.join(held.clips)}, subject seeds from {held.seeds[0]}")
     print(f"reference: ours {describe(config.reference)}; eps_c = GAPS (% of garment vertices inside the body); "
           f"garments at ~{config.vertex_budget} vertices, {config.frames} clip frames at 30 fps; "
-          f"torch threads {torch.get_num_threads()}")
+          f"torch threads {torch.get_num_threads()}, garments stepped {bench.ours.garment_threads} at once")
     for outfit in bench.outfits:
         print(f"  {outfit.label} on {outfit.clip}: " + ", ".join(
             f"{case.garment_type} {case.scene.vertex_count} v ({case.scene.material.name})" for case in outfit.garments))
@@ -870,6 +875,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-newton", action="store_true", help="leave out the newton Style3D rows")
     parser.add_argument("--no-cache", action="store_true", help="recompute references and baselines")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--garment-threads", type=int, default=2,
+                        help="garments the checkpoint steps at once, each on its own thread (2: the 2 cores)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, args.threads))
@@ -888,7 +895,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     cache = Cache(None if args.no_cache else out / "cache")
     started = time.perf_counter()
-    bench = DynamicsBench(checkpoint, QUICK if args.quick else BenchConfig(), cache, newton, not args.no_progress)
+    bench = DynamicsBench(checkpoint, QUICK if args.quick else BenchConfig(), cache, newton, not args.no_progress,
+                          garment_threads=args.garment_threads)
     report(bench, out, str(path))
     print(f"cha bench dynamics{' --quick' if args.quick else ''}: {(time.perf_counter() - started) / 60:.1f} min in all")
     return 0

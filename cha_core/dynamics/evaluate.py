@@ -9,8 +9,12 @@ measures every `metric_every`-th frame:
   and the deepest penetration (exact closest points on the body mesh, cha_core.metrics);
 - strain: principal stretch − 1 percentiles (50, 90, 99) of the triangles;
 - ε_e: the physical energy of the frame per kilogram (inertia + strain + bending + gravity, J/kg,
-  cha_core.metrics.energy), meaningful only between methods on the same frames.
-Methods: "network" (ClothDynamics), "skinning" (the skinned garment of each frame), "reference"
+  cha_core.metrics.energy), meaningful only between methods on the same frames;
+- drift: mean vertex distance from the skinned garment (mm), over the measured frames and at the
+  last one. Dynamics should move loose cloth away from skinning, but a garment that keeps sliding
+  down or lagging the body shows as a drift that grows to the end of the rollout.
+Methods: "network" (ClothDynamics; tethered to the skinned garment where the sequence keeps it
+and the projection's tether is on), "skinning" (the skinned garment of each frame), "reference"
 (cha_core.physics.ClothSolver, one implicit step per frame). `cha train dynamics --evaluate`
 prints the table for a checkpoint.
 """
@@ -46,6 +50,8 @@ class RolloutReport:
     strain_p90: float
     strain_p99: float
     energy_j_per_kg: float
+    drift_mm: float
+    end_drift_mm: float
     ms_per_frame: float
 
 
@@ -70,8 +76,10 @@ def rollout_positions(method: str, sequence: TrainingSequence, material: Materia
         state = dynamics.start(sequence.rest_vertices, material, sequence.garment_start, sequence.body_vertices[0],
                                sequence.body_faces, sequence.dt, previous_positions=previous)
         positions[0] = state.x_current.astype(np.float64)
-        for body in sequence.body_vertices[1:frames]:
-            positions.append(dynamics.step(state, body).astype(np.float64))
+        anchors = sequence.garment_skinned
+        for frame in range(1, frames):
+            anchor = None if anchors is None else anchors[frame]
+            positions.append(dynamics.step(state, sequence.body_vertices[frame], anchor).astype(np.float64))
     else:
         solver = ClothSolver(sequence.topology, material, solver_config)
         state = ClothState(torch.as_tensor(sequence.garment_start, dtype=torch.float64),
@@ -90,8 +98,11 @@ def measure_rollout(positions: np.ndarray, sequence: TrainingSequence, material:
     topology = sequence.topology.to(torch.float64)
     params = ClothParameters.from_materials(material, torch.float64)
     masses = topology.vertex_masses(params.density)
-    rows = []
-    for frame in range(2, len(positions), metric_every):
+    rows, drifts = [], []
+    measured = list(range(2, len(positions), metric_every))
+    if measured and measured[-1] != len(positions) - 1:
+        measured.append(len(positions) - 1)
+    for frame in measured:
         x = positions[frame]
         if not np.all(np.isfinite(x)):
             continue
@@ -102,9 +113,12 @@ def measure_rollout(positions: np.ndarray, sequence: TrainingSequence, material:
         rows.append((100.0 * np.mean(distance < HOOD_THRESHOLD_M), 100.0 * np.mean(distance < 0.0),
                      max(0.0, -float(distance.min())), stretch[50.0], stretch[90.0], stretch[99.0],
                      float(energy[0] / masses.sum())))
+        if sequence.garment_skinned is not None:
+            drifts.append(1000.0 * float(np.linalg.norm(x - sequence.garment_skinned[frame], axis=1).mean()))
     means = np.mean(rows, axis=0) if rows else np.full(7, np.nan)
+    drift, end_drift = (float(np.mean(drifts)), drifts[-1]) if drifts else (np.nan, np.nan)
     return RolloutReport(sequence.name, method, len(positions), finite, *(float(value) for value in means),
-                         ms_per_frame)
+                         drift, end_drift, ms_per_frame)
 
 
 def evaluate_rollout(method: str, sequence: TrainingSequence, material: Material, frames: int,
@@ -118,11 +132,12 @@ def format_reports(reports: list[RolloutReport]) -> str:
     """A plain-text table of reports."""
     header = (f"{'sequence':34s} {'method':9s} {'frames':>6s} {'finite':>6s} {'eps_c HOOD %':>12s} "
               f"{'eps_c GAPS %':>12s} {'max pen mm':>10s} {'strain p50':>10s} {'p90':>7s} {'p99':>7s} "
-              f"{'eps_e J/kg':>10s} {'ms/frame':>9s}")
+              f"{'eps_e J/kg':>10s} {'drift mm':>8s} {'end':>6s} {'ms/frame':>9s}")
     lines = [header, "-" * len(header)]
     for report in reports:
         lines.append(f"{report.sequence:34s} {report.method:9s} {report.frames:6d} {str(report.finite):>6s} "
                      f"{report.collision_hood_percent:12.2f} {report.collision_gaps_percent:12.2f} "
                      f"{1000 * report.max_penetration_m:10.1f} {report.strain_p50:10.3f} {report.strain_p90:7.3f} "
-                     f"{report.strain_p99:7.3f} {report.energy_j_per_kg:10.3f} {report.ms_per_frame:9.1f}")
+                     f"{report.strain_p99:7.3f} {report.energy_j_per_kg:10.3f} {report.drift_mm:8.1f} "
+                     f"{report.end_drift_mm:6.1f} {report.ms_per_frame:9.1f}")
     return "\n".join(lines)

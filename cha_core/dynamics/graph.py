@@ -148,6 +148,18 @@ def body_proximity(points: np.ndarray, body_tree: cKDTree, body_vertices: np.nda
                          BodyEdges(index[within].astype(np.int64), garment.astype(np.int64)))
 
 
+def tether_to_anchor(points: np.ndarray, anchors: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Long-range attachment: points (V, 3) farther than radius (V,) m from their anchors (V, 3)
+    (the skinned garment) moved onto that sphere, towards the anchor; the others unchanged (new array)."""
+    offset = points - anchors
+    distance = np.linalg.norm(offset, axis=1)
+    beyond = distance > radius
+    tethered = np.array(points, copy=True)
+    scale = radius[beyond] / np.maximum(distance[beyond], 1e-12)
+    tethered[beyond] = anchors[beyond] + offset[beyond] * scale[:, None]
+    return tethered
+
+
 def push_out_of_body(points: np.ndarray, proximity: BodyProximity, body_vertices: np.ndarray,
                      clearance: float) -> np.ndarray:
     """points (V, 3) with each one closer than `clearance` to the tangent plane of its nearest body

@@ -20,20 +20,23 @@ frozen (model.TracedNet) in float32 under torch.inference_mode.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig, GarmentGraph, GraphCache, frame_inputs
-from cha_core.dynamics.graph import StrainLimiter, push_out_of_body, without_inward_motion
+from cha_core.dynamics.graph import StrainLimiter, push_out_of_body, tether_to_anchor, without_inward_motion
 from cha_core.dynamics.model import ClothDynamicsNet, TracedNet, integrate
 from cha_core.dynamics.sequences import START_CLEARANCE_M, clear_of_body
 from cha_core.garments import Material
+from cha_core.physics import body_contacts
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "dynamics.pt"
 DEFAULT_PROJECTION_CLEARANCE_M = 2e-3
+DEFAULT_TETHER_SLACK_M = 0.03
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,14 @@ class Projection:
     vertex within contact_margin m of the body may not move further into it
     (graph.without_inward_motion), then the collision projection again. Without it: the collision
     projection alone (clearance 0: off), as in training rollouts.
+
+    First of all, with tether_slack > 0 and an anchor given (the skinned garment of the frame), the
+    long-range attachment of real-time cloth (graph.tether_to_anchor): no vertex ends farther from
+    its skinned position than tether_slack m plus its gap to the body at the start, so loose parts
+    keep room to swing while the garment as a whole cannot slide off the body. The network, trained
+    on a frictionless body, lets garments creep down and lag a turning body by centimetres per
+    second (docs/dynamics.md); the tether bounds that creep and does nothing while the garment
+    stays within reach.
     """
 
     clearance: float = DEFAULT_PROJECTION_CLEARANCE_M
@@ -53,25 +64,29 @@ class Projection:
     strain_limit_iterations: int = 1
     strain_anchor: float = 0.1
     contact_margin: float = 0.01
+    tether_slack: float = DEFAULT_TETHER_SLACK_M
 
     @classmethod
     def off(cls) -> "Projection":
-        """No strain limiting, no collision projection: the network's own prediction."""
-        return cls(0.0, 0.1, 0)
+        """No tether, no strain limiting, no collision projection: the network's own prediction."""
+        return cls(0.0, 0.1, 0, tether_slack=0.0)
 
     def validate(self) -> None:
         if not (self.clearance >= 0 and self.strain_limit > 0 and self.strain_limit_iterations >= 0
-                and self.strain_anchor > 0 and self.contact_margin >= 0):
+                and self.strain_anchor > 0 and self.contact_margin >= 0 and self.tether_slack >= 0):
             raise ValueError("need clearance >= 0, strain_limit > 0, strain_limit_iterations >= 0, "
-                             f"strain_anchor > 0, contact_margin >= 0: {self}")
+                             f"strain_anchor > 0, contact_margin >= 0, tether_slack >= 0: {self}")
 
     def limiter(self, rest_vertices: np.ndarray, k: int) -> StrainLimiter:
         """The StrainLimiter of a garment's rest vertices (V, 3) for this projection."""
         return StrainLimiter.build(rest_vertices, k, self.strain_anchor)
 
-    def apply(self, x_next: np.ndarray, limiter: StrainLimiter, proximity, body_vertices: np.ndarray
-              ) -> np.ndarray:
-        """x_next (V, 3) after strain limiting and collision projection (new array)."""
+    def apply(self, x_next: np.ndarray, limiter: StrainLimiter, proximity, body_vertices: np.ndarray,
+              anchor: np.ndarray | None = None, tether_radius: np.ndarray | None = None) -> np.ndarray:
+        """x_next (V, 3) after the tether (where anchor (V, 3) and tether_radius (V,) m are given),
+        strain limiting and collision projection (new array)."""
+        if self.tether_slack > 0 and anchor is not None and tether_radius is not None:
+            x_next = tether_to_anchor(x_next, np.asarray(anchor, x_next.dtype), tether_radius)
         if self.strain_limit_iterations > 0:
             if self.clearance > 0:
                 pushed = push_out_of_body(x_next, proximity, body_vertices, self.clearance)
@@ -87,7 +102,8 @@ class Projection:
 @dataclass
 class GarmentState:
     """One garment's state: x_current = x_t, x_previous = x_{t−1} (V, 3) float32 m; body_vertices (N, 3)
-    of the body at t; body_faces (M, 3) with their prepared BodySurface; dt s; frame count; graph cache."""
+    of the body at t; body_faces (M, 3) with their prepared BodySurface; dt s; frame count; graph cache;
+    tether_radius (V,) m: how far each vertex may end from its skinned position (Projection)."""
 
     graph: GarmentGraph
     x_current: np.ndarray
@@ -99,6 +115,8 @@ class GarmentState:
     dt: float
     frame: int = 0
     cache: GraphCache | None = None
+    tether_radius: np.ndarray | None = None
+    last_timing: dict[str, float] = field(default_factory=dict)  # seconds of the last step, by part
 
 
 class ClothDynamics:
@@ -113,10 +131,13 @@ class ClothDynamics:
             Projection.off(): raw network).
         traced: run the network traced and frozen (model.TracedNet: the eager results to 1e-5,
             15 % faster); False: the eager module.
+        garment_threads: garments `step_garments` advances at once, each on its own thread (torch,
+            numpy and the KD-tree release the GIL in their kernels; with one torch thread each, two
+            garments use two cores). 1: one after the other.
     """
 
     def __init__(self, checkpoint: str | Path | dict = DEFAULT_CHECKPOINT, rebuild_every: int | None = None,
-                 projection: Projection | None = None, traced: bool = True):
+                 projection: Projection | None = None, traced: bool = True, garment_threads: int = 1):
         from cha_core.dynamics.train import model_config_from_dict
 
         state = checkpoint if isinstance(checkpoint, dict) else torch.load(
@@ -125,31 +146,36 @@ class ClothDynamics:
         model.load_state_dict(state["model"])
         features = FeatureConfig(**state["feature_config"])
         self._setup(model, features if rebuild_every is None else replace(features, rebuild_every=rebuild_every),
-                    "both" if state.get("stage", "fine") == "fine" else "coarse", projection or Projection(), traced)
+                    "both" if state.get("stage", "fine") == "fine" else "coarse", projection or Projection(), traced,
+                    garment_threads)
         self.provenance = {key: state[key] for key in ("command", "recipe", "held_out", "step", "seconds")
                            if key in state}
 
     @classmethod
     def from_model(cls, model: ClothDynamicsNet, feature_config: FeatureConfig, levels: str = "both",
-                   projection: Projection | None = None, traced: bool = False) -> "ClothDynamics":
+                   projection: Projection | None = None, traced: bool = False, garment_threads: int = 1
+                   ) -> "ClothDynamics":
         """Wrap an in-memory model (tests, evaluation during training); eager by default, since a
         traced network keeps the weights it was traced with."""
         dynamics = cls.__new__(cls)
-        dynamics._setup(model, feature_config, levels, projection or Projection(), traced)
+        dynamics._setup(model, feature_config, levels, projection or Projection(), traced, garment_threads)
         dynamics.provenance = {}
         return dynamics
 
     def _setup(self, model: ClothDynamicsNet, feature_config: FeatureConfig, levels: str,
-               projection: Projection, traced: bool) -> None:
+               projection: Projection, traced: bool, garment_threads: int) -> None:
         feature_config.validate()
         projection.validate()
+        if garment_threads < 1:
+            raise ValueError(f"garment_threads must be >= 1, got {garment_threads}")
         self.model = model.float().eval()
         self._traced = TracedNet(self.model, levels) if traced else None
         self.feature_config = feature_config
         self.levels = levels
         self.projection = projection
         self._surface: BodySurface | None = None
-        self.last_timing: dict[str, float] = {}  # seconds of the last step: features, network, projection
+        self.garment_threads = garment_threads
+        self._pool = ThreadPoolExecutor(garment_threads, "garment") if garment_threads > 1 else None
 
     def body_surface(self, body_faces: np.ndarray, vertex_count: int) -> BodySurface:
         """The prepared BodySurface of these faces (kept while the same body is used)."""
@@ -183,10 +209,13 @@ class ClothDynamics:
             raise ValueError(f"body_vertices must be finite (N, 3), got {body.shape}")
         faces = np.asarray(body_faces, np.int64)
         surface = self.body_surface(faces, len(body))
-        cleared = clear_of_body(positions, body, faces, START_CLEARANCE_M).astype(np.float32)
+        contact = body_contacts(positions, body, faces)
+        cleared = clear_of_body(positions, body, faces, START_CLEARANCE_M, contact).astype(np.float32)
         previous = previous + (cleared - positions)
+        gap = np.maximum(contact.signed_distance, 0.0).astype(np.float32)
         state = GarmentState(graph, cleared, previous, body.copy(), faces, surface,
-                             self.projection.limiter(graph.rest_vertices, self.feature_config.k), float(dt))
+                             self.projection.limiter(graph.rest_vertices, self.feature_config.k), float(dt),
+                             tether_radius=self.projection.tether_slack + gap)
         self._prepare(state)
         return state
 
@@ -200,9 +229,11 @@ class ClothDynamics:
                                      self.feature_config)
             self._traced.prepare(inputs)
 
-    def step(self, state: GarmentState, body_next: np.ndarray | BodyFrame) -> np.ndarray:
+    def step(self, state: GarmentState, body_next: np.ndarray | BodyFrame, anchor: np.ndarray | None = None
+             ) -> np.ndarray:
         """Advance one frame against the body at t + 1 ((N, 3) vertices or a prepared BodyFrame);
-        updates `state` and returns the new garment positions (V, 3) float32."""
+        anchor (V, 3): the skinned garment at t + 1, which the projection's tether keeps the garment
+        near (None: no tether). Updates `state` and returns the new garment positions (V, 3) float32."""
         shape = (body_next.vertices if isinstance(body_next, BodyFrame) else np.asarray(body_next)).shape
         if shape != state.body_vertices.shape:
             raise ValueError(f"body must have shape {state.body_vertices.shape}, got {shape}")
@@ -217,10 +248,25 @@ class ClothDynamics:
             x_next = integrate(torch.from_numpy(state.x_current), torch.from_numpy(state.x_previous),
                                acceleration, state.dt).numpy()
         predicted = time.perf_counter()
-        x_next = self.projection.apply(x_next, state.limiter, inputs.proximity, body.vertices)
-        self.last_timing = {"features": featured - started, "network": predicted - featured,
-                            "projection": time.perf_counter() - predicted}
+        if anchor is not None and np.shape(anchor) != state.x_current.shape:
+            raise ValueError(f"anchor must have shape {state.x_current.shape}, got {np.shape(anchor)}")
+        x_next = self.projection.apply(x_next, state.limiter, inputs.proximity, body.vertices, anchor,
+                                       state.tether_radius)
+        state.last_timing = {"features": featured - started, "network": predicted - featured,
+                             "projection": time.perf_counter() - predicted}
         state.x_previous, state.x_current = state.x_current, np.ascontiguousarray(x_next, np.float32)
         state.body_vertices = body.vertices.astype(np.float32)
         state.frame += 1
         return state.x_current.copy()
+
+    def step_garments(self, states: list[GarmentState], body_next: BodyFrame,
+                      anchors: list[np.ndarray] | None = None) -> list[np.ndarray]:
+        """`step` every garment of one body against the same prepared body frame (anchors: each
+        garment's skinned positions at t + 1, or None), up to `garment_threads` at once; the new
+        positions in the order of `states`."""
+        anchors = [None] * len(states) if anchors is None else anchors
+        if len(anchors) != len(states):
+            raise ValueError(f"need one anchor per garment: {len(states)} garments, {len(anchors)} anchors")
+        if self._pool is None or len(states) < 2:
+            return [self.step(state, body_next, anchor) for state, anchor in zip(states, anchors)]
+        return list(self._pool.map(lambda pair: self.step(pair[0], body_next, pair[1]), zip(states, anchors)))

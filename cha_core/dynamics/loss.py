@@ -1,8 +1,8 @@
 """Self-supervised physics loss (CHA Eq. 14): the incremental potential of the predicted x_{t+1}.
 
-L(x_{t+1}) = inertia + StVK strain + bending + gravity + body collision, the energies of
-cha_core.physics, divided by the garment's total mass (J/kg) so losses of light and heavy
-fabrics are on one scale. Its minimiser is the implicit Euler step that
+L(x_{t+1}) = inertia + StVK strain + bending + gravity + body collision (+ contact friction),
+the energies of cha_core.physics, divided by the garment's total mass (J/kg) so losses of light
+and heavy fabrics are on one scale. Its minimiser is the implicit Euler step that
 cha_core.physics.ClothSolver computes, so a network minimising it learns that integrator
 without ground-truth simulations.
 
@@ -13,6 +13,11 @@ Two training-only changes keep the loss usable on real garments:
 - the cubic collision hinge k·depth³ is continued linearly (C¹) beyond `collision_depth_clip`,
   so one vertex that an early, untrained network pushes centimetres into the body contributes a
   bounded gradient (3k·clip², still pushing out) instead of a spike that swamps every other term.
+
+Friction (cha_core.physics.friction, HOOD trains with one too) is not part of the paper's Eq. 14;
+without it the learned garments slide down and lag a turning body, as they would on a frictionless
+body. `friction_contact` marks the vertices whose inertial prediction lies within
+`friction_distance` of the body and resists their slip relative to the body point under them.
 """
 from __future__ import annotations
 
@@ -24,9 +29,12 @@ import torch
 from cha_core.dynamics.graph import BodyProximity
 from cha_core.garments import Material
 from cha_core.physics import (DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS, ClothParameters,
-                              ClothTopology, StepProblem, hinge_penalty, incremental_potential)
+                              ClothTopology, FrictionContact, StepProblem, friction_energy, hinge_penalty,
+                              incremental_potential)
 
 DEFAULT_COLLISION_DEPTH_CLIP_M = 5e-3
+DEFAULT_FRICTION_STIFFNESS = 1e4  # 1/s²: 11× the inertia term's 1/dt² at 30 fps; TrainConfig's default is 0
+DEFAULT_FRICTION_DISTANCE_M = 5e-3
 _FAR_BELOW_M = 1.0  # contact plane of vertices with no body near: this far below them, never active
 
 
@@ -64,6 +72,20 @@ def step_problem(physics: GarmentPhysics, x_current: torch.Tensor, x_previous: t
                        collision_margin, collision_stiffness)
 
 
+def friction_contact(physics: GarmentPhysics, proximity: BodyProximity, body_current: np.ndarray,
+                     body_next: np.ndarray, stiffness: float = DEFAULT_FRICTION_STIFFNESS,
+                     distance: float = DEFAULT_FRICTION_DISTANCE_M) -> FrictionContact:
+    """The frame's friction contacts: garment vertices whose nearest body vertex (body_current,
+    body_next (N, 3) at t and t + 1) lies within `distance` along its normal; stiffness κ 1/s²."""
+    touching = proximity.near & (proximity.signed_distance < distance)
+    displacement = np.zeros((len(touching), 3))
+    nearest = proximity.nearest[touching]
+    displacement[touching] = body_next[nearest] - body_current[nearest]
+    weights = physics.masses * float(stiffness) * torch.as_tensor(touching, dtype=torch.float32)[None]
+    return FrictionContact(torch.as_tensor(displacement, dtype=torch.float32)[None],
+                           torch.as_tensor(proximity.normal, dtype=torch.float32)[None], weights)
+
+
 def clipped_collision_energy(x: torch.Tensor, problem: StepProblem,
                              depth_clip: float = DEFAULT_COLLISION_DEPTH_CLIP_M) -> torch.Tensor:
     """(B,) J: k·depth³ up to depth_clip below the margin, then its tangent line (x (B, V, 3))."""
@@ -76,10 +98,16 @@ def clipped_collision_energy(x: torch.Tensor, problem: StepProblem,
 
 
 def physics_loss(x_next: torch.Tensor, problem: StepProblem,
-                 depth_clip: float | None = DEFAULT_COLLISION_DEPTH_CLIP_M) -> torch.Tensor:
-    """Incremental potential per kilogram (0-d tensor, J/kg) of x_next (V, 3); depth_clip None
-    keeps the plain cubic collision hinge of cha_core.physics."""
+                 depth_clip: float | None = DEFAULT_COLLISION_DEPTH_CLIP_M,
+                 friction: FrictionContact | None = None) -> torch.Tensor:
+    """Incremental potential per kilogram (0-d tensor, J/kg) of x_next (V, 3), plus the friction
+    energy of `friction` where given; depth_clip None keeps the plain cubic collision hinge of
+    cha_core.physics."""
     if depth_clip is None:
-        return incremental_potential(x_next[None], problem)[0] / problem.masses.sum()
-    without_collision = incremental_potential(x_next[None], replace(problem, collision_stiffness=0.0))
-    return (without_collision + clipped_collision_energy(x_next[None], problem, depth_clip))[0] / problem.masses.sum()
+        energy = incremental_potential(x_next[None], problem)
+    else:
+        energy = (incremental_potential(x_next[None], replace(problem, collision_stiffness=0.0))
+                  + clipped_collision_energy(x_next[None], problem, depth_clip))
+    if friction is not None:
+        energy = energy + friction_energy(x_next[None], problem.x_current, friction)
+    return energy[0] / problem.masses.sum()

@@ -21,6 +21,7 @@ x_{t+1} = x_t + v Δt + a Δt².
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import torch
@@ -211,6 +212,9 @@ class _TotalAcceleration(nn.Module):
         return self.net(FrameInputs(*tensors), self.levels).total
 
 
+_PROFILING_RUNS = 2
+
+
 class TracedNet:
     """The total acceleration of a ClothDynamicsNet, traced (torch.jit.trace + freeze) for inference.
 
@@ -227,6 +231,7 @@ class TracedNet:
         self.net = net.eval()
         self.levels = levels
         self._traced: dict[int, torch.jit.ScriptModule] = {}
+        self._tracing = threading.Lock()  # garments stepped on several threads may meet a new width together
 
     def __call__(self, inputs: FrameInputs) -> torch.Tensor:
         return self.prepare(inputs)(*(getattr(inputs, name) for name in INPUT_FIELDS))
@@ -237,7 +242,9 @@ class TracedNet:
             raise ValueError(f"node features must be (V, {NODE_FEATURES}), got {tuple(inputs.node.shape)}")
         columns = int(inputs.interpolation_index.shape[1])
         if columns not in self._traced:
-            self._traced[columns] = self._trace(tuple(getattr(inputs, name) for name in INPUT_FIELDS))
+            with self._tracing:
+                if columns not in self._traced:
+                    self._traced[columns] = self._trace(tuple(getattr(inputs, name) for name in INPUT_FIELDS))
         return self._traced[columns]
 
     def _trace(self, tensors: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
@@ -249,8 +256,14 @@ class TracedNet:
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
             with torch.no_grad():
-                traced = torch.jit.trace(_TotalAcceleration(self.net, self.levels), tensors, check_trace=False)
-                return torch.jit.freeze(traced.eval())
+                traced = torch.jit.freeze(torch.jit.trace(_TotalAcceleration(self.net, self.levels), tensors,
+                                                          check_trace=False).eval())
+        with torch.inference_mode():
+            # TorchScript's profiling executor optimises the graph only after its first calls: at 8k
+            # vertices the first two steps took 127 and 60 ms against 31 ms afterwards; run them here
+            for _ in range(_PROFILING_RUNS):
+                traced(*tensors)
+        return traced
 
 
 def integrate(x_current: torch.Tensor, x_previous: torch.Tensor, acceleration: torch.Tensor, dt: float

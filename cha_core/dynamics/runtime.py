@@ -77,7 +77,8 @@ class AnimatorConfig:
     restart_after_s: larger gaps (and stamps that do not increase) restart from skinning;
     max_deviation_m: a simulated vertex farther than this from its skinned position restarts
     its garment; effects: the planner's settings; global_opt: the global optimisation's;
-    reference: the ClothSolver settings of the reference solver (its budget = the planner's).
+    reference: the ClothSolver settings of the reference solver (its budget = the planner's);
+    garment_threads: simulated garments the network steps at once (ClothDynamics.garment_threads).
     """
 
     solver: str = "network+global"
@@ -90,6 +91,7 @@ class AnimatorConfig:
     effects: EffectsConfig = field(default_factory=EffectsConfig)
     global_opt: GlobalOptConfig = field(default_factory=GlobalOptConfig)
     reference: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=20))
+    garment_threads: int = 1
 
     def __post_init__(self) -> None:
         self.validate()
@@ -104,6 +106,8 @@ class AnimatorConfig:
             raise ValueError(f"catch_up_after must be >= 1 (frame times), got {self.catch_up_after}")
         if self.restart_after_s <= self.catch_up_after * self.frame_time_s:
             raise ValueError("restart_after_s must exceed catch_up_after frame times")
+        if self.garment_threads < 1:
+            raise ValueError(f"garment_threads must be >= 1, got {self.garment_threads}")
         rotation_to_y_up(self.up)
         self.global_opt.validate()
         self.effects.validate()
@@ -143,14 +147,14 @@ class _Timer:
         self._last = now
 
 
-def load_dynamics(checkpoint: str | Path) -> ClothDynamics:
+def load_dynamics(checkpoint: str | Path, garment_threads: int = 1) -> ClothDynamics:
     """The dynamics network of a checkpoint, with a clear error when the file is missing."""
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(
             f"dynamics checkpoint {path} not found: train one with `cha train dynamics` and point "
             f"`checkpoint` at it, or use solver 'skinning' or 'reference'")
-    return ClothDynamics(path)
+    return ClothDynamics(path, garment_threads=garment_threads)
 
 
 class GarmentAnimator:
@@ -166,7 +170,7 @@ class GarmentAnimator:
         config.validate()
         self.config = config
         self.dynamics = dynamics if dynamics is not None or not config.uses_network else load_dynamics(
-            config.checkpoint)
+            config.checkpoint, config.garment_threads)
         self._rotation = rotation_to_y_up(config.up).astype(np.float32)
         self.avatar: Avatar | None = None
         self._last_signature: tuple | None = None
@@ -315,14 +319,16 @@ class GarmentAnimator:
         plan = plan_frame(self._analysis, config.effects, motion, budget, config.reference.tolerance, speeds)
         body_frame = self.dynamics.prepare_body(body_sim, self.avatar.body.faces)
         surface = None
-        positions, predicted = {}, {}
+        positions = {}
+        simulated = [name for name, garment_plan in plan.garments.items() if garment_plan.mode == "simulate"]
+        timer.lap("dynamics")
+        predicted = dict(zip(simulated, self.dynamics.step_garments([self._states[name] for name in simulated],
+                                                                    body_frame, [skinned[name] for name in simulated])))
+        timer.lap("network")
         for name, garment_plan in plan.garments.items():
-            state, previous = self._states[name], self._history[name][0]
             if garment_plan.mode == "simulate":
-                timer.lap("dynamics")
-                predicted[name] = self.dynamics.step(state, body_frame)
-                timer.lap("network")
                 continue
+            previous = self._history[name][0]
             carried = previous + (skinned[name] - self._skinned[name])
             if garment_plan.mode == "skip":
                 x = carried
@@ -393,5 +399,7 @@ def animator_config_from_parameters(values: dict) -> AnimatorConfig:
     for name in ("frame_time_s", "catch_up_after", "restart_after_s", "max_deviation_m"):
         if name in values:
             values[name] = float(values[name])
+    if "garment_threads" in values:
+        values["garment_threads"] = int(values["garment_threads"])
     return AnimatorConfig(**values, effects=EffectsConfig.from_dict(effects_values),
                           global_opt=GlobalOptConfig.from_dict(global_values))

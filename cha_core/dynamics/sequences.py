@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cha_core.garments import GARMENT_TYPES
-from cha_core.physics import ClothTopology, body_contacts
+from cha_core.physics import BodyContact, ClothTopology, body_contacts
 
 DEFAULT_GARMENTS = ("tshirt", "pants", "dress", "tanktop", "skirt", "shorts", "longsleeve")
 DEFAULT_CLIPS = ("deepmimic_walk", "deepmimic_run", "deepmimic_dance_a", "deepmimic_kick", "deepmimic_jump",
@@ -72,10 +72,11 @@ def default_recipe(sequences: int, frames: int, seed: int, garments: tuple[str, 
 
 
 def clear_of_body(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
-                  clearance: float = START_CLEARANCE_M) -> np.ndarray:
+                  clearance: float = START_CLEARANCE_M, contact: BodyContact | None = None) -> np.ndarray:
     """points (P, 3) with every one closer to the body surface than `clearance` (or inside it)
-    moved to its closest body point plus clearance along the body normal; (P, 3) float64."""
-    contact = body_contacts(points, body_vertices, body_faces)
+    moved to its closest body point plus clearance along the body normal; (P, 3) float64.
+    contact: the points' body contacts, where already found."""
+    contact = body_contacts(points, body_vertices, body_faces) if contact is None else contact
     cleared = np.array(points, np.float64)
     close = contact.signed_distance < clearance
     cleared[close] = contact.point[close] + clearance * contact.normal[close]

@@ -5,8 +5,11 @@ both through a clip, and resamples the two garments to `total_vertices` vertices
 network sees points only, so resampling is exact for timing): fewer vertices by farthest-point
 sampling, more by adding mesh-edge midpoints (skinned positions interpolate linearly along an
 edge). `time_dynamics` then steps both garments through the clip with one shared prepared body
-per frame, as the dynamics node does, and reports the wall time split into body preparation,
-feature building, the network, and the rest (integration, collision projection).
+per frame, as the dynamics node does (`ClothDynamics.step_garments`: one garment after the other,
+or with garment_threads > 1 both at once on their own threads), and reports the wall time split
+into body preparation, then per garment feature building, the network and the end-of-step
+projection. With garments on several threads those parts overlap, and their sums exceed the
+wall time.
 
     from cha_core.dynamics.timing import outfit_motion, time_dynamics
     motion = outfit_motion(8000)
@@ -50,13 +53,14 @@ class SpeedReport:
 
     vertices: int
     threads: int
+    garment_threads: int
     frames: int
     ms_per_frame: float
     ms_p90: float
     body_ms: float
     features_ms: float
     network_ms: float
-    other_ms: float
+    projection_ms: float
 
 
 def _edge_midpoints(faces: np.ndarray) -> np.ndarray:
@@ -129,35 +133,34 @@ def time_dynamics(dynamics, motion: OutfitMotion, threads: int = 1, warmup: int 
             started = time.perf_counter()
             body = dynamics.prepare_body(motion.body_vertices[frame], motion.body_faces)
             body_seconds = time.perf_counter() - started
-            features = network = 0.0
-            for state in states:
-                dynamics.step(state, body)
-                features += dynamics.last_timing["features"]
-                network += dynamics.last_timing["network"]
+            dynamics.step_garments(states, body, [skinned[frame] for skinned in motion.skinned])
             total = time.perf_counter() - started
             if frame - 2 >= warmup:
                 totals.append(total)
-                split.append((body_seconds, features, network, total - body_seconds - features - network))
+                split.append([body_seconds] + [sum(state.last_timing[part] for state in states)
+                                               for part in ("features", "network", "projection")])
     finally:
         torch.set_num_threads(previous_threads)
     totals_ms, split_ms = 1000.0 * np.array(totals), 1000.0 * np.mean(split, axis=0)
-    return SpeedReport(motion.vertex_count, threads, len(totals), float(totals_ms.mean()),
+    return SpeedReport(motion.vertex_count, threads, dynamics.garment_threads, len(totals), float(totals_ms.mean()),
                        float(np.percentile(totals_ms, 90)), *(float(value) for value in split_ms))
 
 
 def format_speed(reports: list[SpeedReport]) -> str:
-    header = (f"{'vertices':>8s} {'threads':>7s} {'ms/frame':>9s} {'p90':>7s} {'fps':>6s} {'body':>6s} "
-              f"{'features':>8s} {'network':>8s} {'other':>6s}")
+    header = (f"{'vertices':>8s} {'threads':>7s} {'garment threads':>15s} {'ms/frame':>9s} {'p90':>7s} {'fps':>6s} "
+              f"{'body':>6s} {'features':>8s} {'network':>8s} {'projection':>10s}")
     lines = [header, "-" * len(header)]
     for report in reports:
-        lines.append(f"{report.vertices:8d} {report.threads:7d} {report.ms_per_frame:9.1f} {report.ms_p90:7.1f} "
-                     f"{1000.0 / report.ms_per_frame:6.1f} {report.body_ms:6.1f} {report.features_ms:8.1f} "
-                     f"{report.network_ms:8.1f} {report.other_ms:6.1f}")
+        lines.append(f"{report.vertices:8d} {report.threads:7d} {report.garment_threads:15d} "
+                     f"{report.ms_per_frame:9.1f} {report.ms_p90:7.1f} {1000.0 / report.ms_per_frame:6.1f} "
+                     f"{report.body_ms:6.1f} {report.features_ms:8.1f} {report.network_ms:8.1f} "
+                     f"{report.projection_ms:10.1f}")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """python -m cha_core.dynamics.timing [--checkpoint PATH] [--vertices 2000,4000,...] [--threads 1,2]"""
+    """python -m cha_core.dynamics.timing [--checkpoint PATH] [--vertices 2000,4000,...] [--threads 1,2]
+    [--garment-threads 1,2]"""
     import argparse
 
     from cha_core.dynamics.inference import DEFAULT_CHECKPOINT, ClothDynamics
@@ -167,13 +170,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vertices", default=",".join(map(str, SPEED_VERTEX_COUNTS)),
                         help="total garment vertices (T-shirt + pants), comma-separated")
     parser.add_argument("--threads", default="1,2", help="torch threads to time, comma-separated")
+    parser.add_argument("--garment-threads", default="1,2",
+                        help="garments stepped at once (ClothDynamics garment_threads), comma-separated")
     parser.add_argument("--frames", type=int, default=30, help="frames of the clip (3 warm-up frames untimed)")
     args = parser.parse_args(argv)
-    dynamics = ClothDynamics(args.checkpoint)
+    variants = [ClothDynamics(args.checkpoint, garment_threads=int(value)) for value in args.garment_threads.split(",")]
     reports = []
     for count in (int(value) for value in args.vertices.split(",")):
         motion = outfit_motion(count, frames=args.frames)
-        reports.extend(time_dynamics(dynamics, motion, threads=int(threads)) for threads in args.threads.split(","))
+        reports.extend(time_dynamics(dynamics, motion, threads=int(threads))
+                       for dynamics in variants for threads in args.threads.split(","))
     print(format_speed(reports))
     return 0
 

@@ -19,8 +19,8 @@ A rollout restarts from the skinned first frame with its initial velocity and a 
 HOOD-range material when the clip ends, after the curriculum's rollout length (from
 `curriculum_start_frames` at step 0 linearly up to `rollout_frames` at `curriculum_steps`),
 when a prediction turns non-finite, when more than `max_inside_fraction` of the garment's
-inertial prediction is inside the body, or when the state's inertial-guess loss exceeds
-`restart_loss` J/kg (a crumpled or overstretched state that teaches nothing).
+inertial prediction is inside the body, or when the state's inertial-guess loss (friction left out)
+exceeds `restart_loss` J/kg (a crumpled or overstretched state that teaches nothing).
 
 Logged loss: the physics loss minus that of the inertial guess 2x_t − x_{t−1} (zero network
 output), in J/kg; it starts at 0 and goes negative as the network learns (gradients are the
@@ -50,7 +50,9 @@ from cha_core.dynamics.features import (BodyFrame, BodySurface, FeatureConfig, G
                                         frame_inputs, normalised_material)
 from cha_core.dynamics.graph import StrainLimiter
 from cha_core.dynamics.inference import DEFAULT_PROJECTION_CLEARANCE_M, Projection
-from cha_core.dynamics.loss import DEFAULT_COLLISION_DEPTH_CLIP_M, GarmentPhysics, physics_loss, step_problem
+from cha_core.dynamics.loss import (DEFAULT_COLLISION_DEPTH_CLIP_M, DEFAULT_FRICTION_DISTANCE_M,
+                                    DEFAULT_FRICTION_STIFFNESS, GarmentPhysics, friction_contact, physics_loss,
+                                    step_problem)
 from cha_core.dynamics.model import ClothDynamicsNet, LevelConfig, ModelConfig, integrate, parameter_count
 from cha_core.dynamics.sequences import (DEFAULT_CLIPS, DEFAULT_GARMENTS, HELD_OUT_CLIPS, HELD_OUT_SEED_START,
                                          TrainingSequence, build_sequences, check_not_held_out, default_recipe,
@@ -67,7 +69,9 @@ class TrainConfig:
     """Training schedule. steps / minutes: budgets (whichever ends first); coarse_fraction: share
     of either budget for stage 1; rollout_frames: frames before a rollout restarts;
     collision_depth_clip m: depth beyond which the collision loss grows linearly (loss.py);
-    max_inside_fraction: share of vertices inside the body that restarts a rollout."""
+    friction_stiffness 1/s² (0: frictionless body, how the shipped checkpoint was trained),
+    friction_distance m: contact friction of the loss (loss.friction_contact); max_inside_fraction: share of vertices inside the body that
+    restarts a rollout."""
 
     steps: int = 20000
     minutes: float = 60.0
@@ -79,6 +83,8 @@ class TrainConfig:
     curriculum_steps: int = 3000
     restart_loss: float = 100.0
     collision_depth_clip: float = DEFAULT_COLLISION_DEPTH_CLIP_M
+    friction_stiffness: float = 0.0
+    friction_distance: float = DEFAULT_FRICTION_DISTANCE_M
     max_inside_fraction: float = 0.2
     projection_clearance: float = DEFAULT_PROJECTION_CLEARANCE_M
     strain_limit: float = 0.1
@@ -87,8 +93,9 @@ class TrainConfig:
     seed: int = 0
 
     def projection(self) -> Projection:
-        """The end-of-step projection of training rollouts."""
-        return Projection(self.projection_clearance, self.strain_limit, self.strain_limit_iterations)
+        """The end-of-step projection of training rollouts (no tether: the loss must see the
+        network's own drift)."""
+        return Projection(self.projection_clearance, self.strain_limit, self.strain_limit_iterations, tether_slack=0.0)
 
     def validate(self) -> None:
         if self.steps < 1 or not self.minutes > 0 or not 0.0 <= self.coarse_fraction <= 1.0:
@@ -100,6 +107,8 @@ class TrainConfig:
         self.projection().validate()
         if not self.collision_depth_clip > 0 or not 0.0 < self.max_inside_fraction <= 1.0:
             raise ValueError(f"need collision_depth_clip > 0 and max_inside_fraction in (0, 1]: {self}")
+        if not (self.friction_stiffness >= 0 and self.friction_distance >= 0):
+            raise ValueError(f"need friction_stiffness >= 0 and friction_distance >= 0: {self}")
 
 
 @dataclass
@@ -194,10 +203,11 @@ class Trainer:
         return "coarse"
 
     def prediction_loss(self, index: int, rollout: _Rollout, levels: str
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, GraphCache, float, np.ndarray]:
-        """(x_{t+1}, loss, loss of the inertial guess, graph cache, share of vertices whose inertial
-        prediction is inside the body, x_{t+1} projected out of the body (V, 3) numpy) for one
-        rollout state."""
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, GraphCache, float,
+                                   np.ndarray]:
+        """(x_{t+1}, loss, loss of the inertial guess, that loss without friction, graph cache, share
+        of vertices whose inertial prediction is inside the body, x_{t+1} projected out of the body
+        (V, 3) numpy) for one rollout state."""
         sequence = self.sequences[index]
         frame = rollout.frame
         body_next = sequence.body_vertices[frame + 1]
@@ -210,16 +220,22 @@ class Trainer:
         x_next = integrate(rollout.x_current, rollout.x_previous, acceleration, sequence.dt)
         problem = step_problem(rollout.physics, rollout.x_current, rollout.x_previous, body_next,
                                inputs.proximity, sequence.dt)
-        clip = self.train_config.collision_depth_clip
-        loss = physics_loss(x_next, problem, clip)
+        config = self.train_config
+        clip = config.collision_depth_clip
+        friction = None
+        if config.friction_stiffness > 0:
+            friction = friction_contact(rollout.physics, inputs.proximity, sequence.body_vertices[frame], body_next,
+                                        config.friction_stiffness, config.friction_distance)
+        loss = physics_loss(x_next, problem, clip, friction)
         with torch.no_grad():
-            inertial = physics_loss(integrate(rollout.x_current, rollout.x_previous,
-                                              torch.zeros_like(acceleration), sequence.dt), problem, clip)
+            guess = integrate(rollout.x_current, rollout.x_previous, torch.zeros_like(acceleration), sequence.dt)
+            inertial = physics_loss(guess, problem, clip, friction)
+            frictionless = inertial if friction is None else physics_loss(guess, problem, clip)
         inside = float(np.mean(inputs.proximity.signed_distance < 0.0))
         projected = x_next.detach().numpy()
         if np.all(np.isfinite(projected)):
-            projected = self.train_config.projection().apply(projected, rollout.limiter, inputs.proximity, body_next)
-        return x_next, loss, inertial, cache, inside, projected
+            projected = config.projection().apply(projected, rollout.limiter, inputs.proximity, body_next)
+        return x_next, loss, inertial, frictionless, cache, inside, projected
 
     def train_step(self) -> HistoryEntry:
         """One optimisation step on the next sequence's rollout; advances that rollout."""
@@ -231,7 +247,8 @@ class Trainer:
         rollout = self._rollouts[index]
         if rollout is None:
             rollout = self._rollouts[index] = self._start_rollout(index)
-        x_next, loss, inertial, cache, inside, projected = self.prediction_loss(index, rollout, _LEVELS[self.stage])
+        x_next, loss, inertial, frictionless, cache, inside, projected = self.prediction_loss(
+            index, rollout, _LEVELS[self.stage])
         entry = HistoryEntry(self.step, self.stage, loss.item(), (loss - inertial).item(), inside)
         self.optimizer.zero_grad(set_to_none=True)
         if math.isfinite(entry.loss):
@@ -247,7 +264,7 @@ class Trainer:
                     or rollout.frame + 1 >= self.rollout_length())
         config = self.train_config
         diverged = (inside > config.max_inside_fraction or not math.isfinite(entry.loss)
-                    or not float(inertial) < config.restart_loss)
+                    or not float(frictionless) < config.restart_loss)
         if finished or diverged or not bool(torch.isfinite(x_next).all()):
             self._rollouts[index] = None
         else:
@@ -272,7 +289,7 @@ class Trainer:
         finally:
             self.rng = saved_rng
         with torch.no_grad():
-            _, loss, inertial, _, _, _ = self.prediction_loss(index, rollout, _LEVELS[self.stage])
+            _, loss, inertial, _, _, _, _ = self.prediction_loss(index, rollout, _LEVELS[self.stage])
         return float(loss - inertial)
 
     def run(self, steps: int | None = None, minutes: float | None = None, progress: bool = True,
@@ -354,6 +371,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--strain-limit-iterations", type=int, default=defaults.strain_limit_iterations,
                         help="strain limiting passes at the end of each training-rollout step (0: off; "
                              "also applies on --resume)")
+    parser.add_argument("--friction-stiffness", type=float, default=defaults.friction_stiffness,
+                        help="contact friction κ of the loss, 1/s² (0: frictionless body, as the shipped checkpoint; "
+                             f"{DEFAULT_FRICTION_STIFFNESS:g} is the loss module's suggestion; also applies on --resume)")
     parser.add_argument("--sequences", type=int, default=21, help="training sequences to build")
     parser.add_argument("--frames", type=int, default=90, help="frames per sequence (at most)")
     parser.add_argument("--garments", default=",".join(DEFAULT_GARMENTS), help="comma-separated garment types")
@@ -375,14 +395,18 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--eval-frames", type=int, default=90, help="frames per held-out rollout")
     parser.add_argument("--eval-garments", default="tshirt,pants,dress,tanktop")
     parser.add_argument("--eval-clips", default=",".join(HELD_OUT_CLIPS[:2]))
+    parser.add_argument("--tether-slack", type=float, default=Projection().tether_slack,
+                        help="with --evaluate: the projection's tether slack, m (0: no tether)")
     parser.add_argument("--reference-frames", type=int, default=0,
                         help="with --evaluate: also run the reference solver for this many frames (slow)")
     return parser
 
 
 def evaluate_checkpoint(checkpoint: Path, frames: int, garments: tuple[str, ...], clips: tuple[str, ...],
-                        reference_frames: int = 0, progress: bool = True) -> str:
-    """The held-out rollout table of a checkpoint (evaluate.py), one cotton material per garment."""
+                        reference_frames: int = 0, progress: bool = True,
+                        tether_slack: float = Projection().tether_slack) -> str:
+    """The held-out rollout table of a checkpoint (evaluate.py), one cotton material per garment;
+    "network" ends each step with Projection(tether_slack=tether_slack), "raw net" with none."""
     from cha_core.dynamics.evaluate import evaluate_rollout, format_reports
     from cha_core.dynamics.inference import ClothDynamics
     from cha_core.dynamics.sequences import held_out_recipe
@@ -390,7 +414,8 @@ def evaluate_checkpoint(checkpoint: Path, frames: int, garments: tuple[str, ...]
 
     sequences = build_sequences(held_out_recipe(frames, garments, clips), progress=progress, keep_skinned=True)
     material = MATERIAL_PRESETS["cotton"]
-    network, raw = ClothDynamics(checkpoint), ClothDynamics(checkpoint, projection=Projection.off())
+    network = ClothDynamics(checkpoint, projection=Projection(tether_slack=tether_slack))
+    raw = ClothDynamics(checkpoint, projection=Projection.off())
     reports = []
     for sequence in tqdm(sequences, desc="held-out rollouts", unit="sequence", disable=not progress):
         reports.append(evaluate_rollout("network", sequence, material, frames, network))
@@ -412,7 +437,8 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = Path(args.checkpoint) if args.checkpoint else out / "dynamics.pt"
     if args.evaluate:
         print(evaluate_checkpoint(checkpoint, args.eval_frames, tuple(args.eval_garments.split(",")),
-                                  tuple(args.eval_clips.split(",")), args.reference_frames, not args.no_progress))
+                                  tuple(args.eval_clips.split(",")), args.reference_frames, not args.no_progress,
+                                  args.tether_slack))
         return 0
     state = None
     if args.resume:
@@ -424,7 +450,8 @@ def main(argv: list[str] | None = None) -> int:
         model_config = model_config_from_dict(state["model_config"])
         feature_config = FeatureConfig(**state["feature_config"])
         train_config = replace(TrainConfig(**state["train_config"]), steps=args.steps, minutes=args.minutes,
-                               strain_limit_iterations=args.strain_limit_iterations)
+                               strain_limit_iterations=args.strain_limit_iterations,
+                               friction_stiffness=args.friction_stiffness)
     else:
         recipe = default_recipe(args.sequences, args.frames, args.seed, tuple(args.garments.split(",")),
                                 tuple(args.clips.split(",")))
@@ -435,7 +462,8 @@ def main(argv: list[str] | None = None) -> int:
                                  rebuild_every=args.rebuild_every)
         train_config = TrainConfig(steps=args.steps, minutes=args.minutes, coarse_fraction=args.coarse_fraction,
                                    learning_rate=args.learning_rate, rollout_frames=args.rollout_frames,
-                                   strain_limit_iterations=args.strain_limit_iterations, seed=args.seed)
+                                   strain_limit_iterations=args.strain_limit_iterations,
+                                   friction_stiffness=args.friction_stiffness, seed=args.seed)
     sequences = build_sequences(recipe, progress=not args.no_progress)
     command = "cha train dynamics " + " ".join(sys.argv[1:] if argv is None else argv)
     provenance = {"command": command if state is None else state.get("command", ""),
