@@ -2,16 +2,20 @@
 self-supervised physics-loss training (`cha train dynamics`) and the inference API.
 
 - `graph`: knn_edges, farthest_point_sampling, coarse_level, body_proximity, push_out_of_body,
-  without_inward_motion, StrainLimiter (local–global strain limiting).
+  without_inward_motion, tether_to_anchor (long-range attachment), StrainLimiter (local–global
+  strain limiting).
 - `features`: FeatureConfig, GarmentGraph, BodyFrame, frame_inputs (network inputs of a frame).
 - `model`: ModelConfig, ClothDynamicsNet (coarse + fine GraphLevel), TracedNet (traced + frozen, for
   inference), integrate.
-- `loss`: GarmentPhysics, step_problem, physics_loss (incremental potential, Eq. 14).
+- `loss`: GarmentPhysics, step_problem, friction_contact, physics_loss (incremental potential,
+  Eq. 14, optionally with contact friction).
 - `sequences`: training motion from make_subject / load_clip / AvatarPoser.
 - `train`: Trainer, TrainConfig, main (`cha train dynamics`).
-- `inference`: ClothDynamics(checkpoint).start(...) / .step(state, body_next), Projection (strain
-  limiting + collision projection at the end of every step); default weights in weights/dynamics.pt.
-- `evaluate`: held-out rollouts (finite, ε_c, strain, ε_e) against skinning and the reference solver.
+- `inference`: ClothDynamics(checkpoint).start(...) / .step(state, body_next, anchor) /
+  .step_garments(states, body, anchors) (garments on threads), Projection (tether to the skinned
+  garment + strain limiting + collision projection at the end of every step); default weights in
+  weights/dynamics.pt.
+- `evaluate`: held-out rollouts (finite, ε_c, strain, ε_e, drift) against skinning and the reference solver.
 - `timing`: ms/frame of T-shirt + pants together at a given vertex count (outfit_motion, time_dynamics).
 """
 from cha_core.dynamics.features import BodyFrame, FeatureConfig, FrameInputs, GarmentGraph, frame_inputs
