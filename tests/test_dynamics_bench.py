@@ -117,8 +117,8 @@ TINY = BenchConfig(
     sizes=(("loose", GarmentSize(ease_m=0.05)),), shapes=(), speed_budgets=(300,), speed_frames=2,
     snug=PoseMLPConfig(hidden=16, steps=4, minutes=0.1, batch=2), snug_frames=5, graph_steps=3, graph_minutes=0.1,
     training_sequences=1, training_frames=4, sweep_k=(4,), sweep_coarse_ratio=(0.2,), sweep_rebuild=(1,),
-    sweep_global_iterations=(1,), sweep_variants=(("latent 8/4", ModelConfig(LevelConfig(8, 1), LevelConfig(4, 1))),),
-    variant_minutes=0.05)
+    sweep_global_iterations=(1,), sweep_tether_slack=(0.0,),
+    sweep_variants=(("latent 8/4", ModelConfig(LevelConfig(8, 1), LevelConfig(4, 1))),), variant_minutes=0.05)
 
 
 @pytest.mark.slow
@@ -151,7 +151,7 @@ def test_quick_bench_end_to_end_on_a_tiny_checkpoint(tmp_path, capsys):
     assert ablation["w/o all (network only)"].extra["opt ms"] < ablation["full"].extra["opt ms"]
     assert results["speed"][0]["vertices"] == sum(case.scene.vertex_count for case in outfit.garments)
     assert np.isfinite(results["speed"][0]["eps_g ours"])
-    assert len(results["sweep"]) == 6 and all(np.isfinite(point["eps_g"]) for point in results["sweep"])
+    assert len(results["sweep"]) == 7 and all(np.isfinite(point["eps_g"]) for point in results["sweep"])
     assert (tmp_path / "dynamics.png").stat().st_size > 10_000
     assert (tmp_path / "dynamics_pareto.png").stat().st_size > 10_000
     printed = capsys.readouterr().out

@@ -18,7 +18,7 @@ vertices inside the body, mean over frames; ms/frame: wall time of the method on
 - Generalisation: the checkpoint on unseen garment sizes and body shapes (T-shirt).
 - Speed: T-shirt + pants together at 2k–16k garment vertices: ours vs newton Style3D 1×5.
 - Accuracy vs time: inference knobs of the checkpoint (K, coarse ratio, graph rebuild interval,
-  global-optimisation iterations) and small variants trained with the short budget
+  global-optimisation iterations, tether slack) and small variants trained with the short budget
   (message-passing steps, latent size); table and Pareto PNG.
 Reference rollouts and the short trainings are cached under OUT/cache, keyed by their inputs.
 
@@ -41,7 +41,7 @@ from cha_core.dynamics.baselines import (PoseMLPBaseline, PoseMLPConfig, Skinned
                                          start_on_topology, train_graph_model)
 from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig
 from cha_core.dynamics.global_opt import GlobalOptConfig, GlobalOptimizer
-from cha_core.dynamics.inference import ClothDynamics
+from cha_core.dynamics.inference import ClothDynamics, Projection
 from cha_core.dynamics.model import LevelConfig, ModelConfig
 from cha_core.dynamics.train import TrainConfig
 from cha_core.garments import GarmentSize
@@ -92,6 +92,7 @@ class BenchConfig:
     sweep_coarse_ratio: tuple[float, ...] = (0.05, 0.1, 0.2)
     sweep_rebuild: tuple[int, ...] = (1, 10)
     sweep_global_iterations: tuple[int, ...] = (1, 3, 10)
+    sweep_tether_slack: tuple[float, ...] = (0.0, 0.015, 0.03, 0.06)
     sweep_variants: tuple[tuple[str, ModelConfig], ...] = (
         ("mp steps 2/1", ModelConfig(LevelConfig(48, 2), LevelConfig(24, 1))),
         ("latent 16/8", ModelConfig(LevelConfig(16, 4), LevelConfig(8, 1))))
@@ -113,7 +114,7 @@ QUICK = BenchConfig(
     speed_budgets=(500, 1000), speed_frames=3, snug=PoseMLPConfig(hidden=32, steps=15, minutes=0.2, batch=2),
     snug_frames=8, graph_steps=6, graph_minutes=0.2, training_sequences=1, training_frames=6,
     sweep_k=(4, 8), sweep_coarse_ratio=(0.2,), sweep_rebuild=(1,), sweep_global_iterations=(1,),
-    sweep_variants=(("latent 8/4", ModelConfig(LevelConfig(8, 1), LevelConfig(4, 1))),), variant_minutes=0.1)
+    sweep_tether_slack=(0.0,), sweep_variants=(("latent 8/4", ModelConfig(LevelConfig(8, 1), LevelConfig(4, 1))),), variant_minutes=0.1)
 
 
 # ---------------------------------------------------------------- held-out data
@@ -402,11 +403,12 @@ def newton_rollout(outfit: OutfitCase, garment_types: list[str], frames: int | N
     return Rollout(positions, ms)
 
 
-def load_dynamics(checkpoint: dict, garment_threads: int = 1, **feature_overrides) -> ClothDynamics:
+def load_dynamics(checkpoint: dict, garment_threads: int = 1, projection: Projection | None = None,
+                  **feature_overrides) -> ClothDynamics:
     """ClothDynamics of a checkpoint dict with some FeatureConfig fields replaced."""
     if feature_overrides:
         checkpoint = {**checkpoint, "feature_config": {**checkpoint["feature_config"], **feature_overrides}}
-    return ClothDynamics(checkpoint, garment_threads=garment_threads)
+    return ClothDynamics(checkpoint, garment_threads=garment_threads, projection=projection)
 
 
 # ---------------------------------------------------------------- scoring and tables
@@ -768,6 +770,9 @@ class DynamicsBench:
             self.ours, outfit, [garment_type],
             make_optimizer(replace(config.global_opt, iterations=count), outfit, [garment_type])))
             for count in config.sweep_global_iterations]
+        runs += [("tether slack", f"{100 * slack:g} cm", lambda slack=slack: rollout_network(
+            load_dynamics(self.checkpoint, projection=Projection(tether_slack=slack)), outfit, [garment_type]))
+            for slack in config.sweep_tether_slack]
         shipped = self.ours.model.config
         runs += [("trained (short)", f"default {shipped.coarse.latent}/{shipped.fine.latent}",
                   lambda: rollout_network(ClothDynamics(self.short_trained(
