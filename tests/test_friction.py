@@ -76,8 +76,9 @@ def test_friction_contact_marks_touching_vertices_and_their_body_motion():
     trainer = Trainer([sequence], ModelConfig(LevelConfig(16, 1), LevelConfig(8, 1)), train_config=TrainConfig())
     rollout = trainer._start_rollout(0)
     inputs, _ = frame_inputs(rollout.graph, rollout.x_current.numpy(), rollout.x_previous.numpy(),
-                             BodyFrame(sequence.body_vertices[1], BodySurface(sequence.body_faces, len(sphere_body(
-                                 0.15, subdivisions=3)[0]))), np.zeros_like(sequence.body_vertices[1]), DT,
+                             BodyFrame(sequence.body_vertices[1], BodySurface(sequence.body_faces,
+                                                                              sequence.body_vertices.shape[1])),
+                             np.zeros_like(sequence.body_vertices[1]), DT,
                              trainer.feature_config)
     physics = GarmentPhysics.build(sequence.topology, MATERIAL_PRESETS["cotton"])
     contact = friction_contact(physics, inputs.proximity, sequence.body_vertices[0], sequence.body_vertices[1],

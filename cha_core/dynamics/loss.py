@@ -108,6 +108,10 @@ def physics_loss(x_next: torch.Tensor, problem: StepProblem,
     else:
         energy = (incremental_potential(x_next[None], replace(problem, collision_stiffness=0.0))
                   + clipped_collision_energy(x_next[None], problem, depth_clip))
-    if friction is not None:
-        energy = energy + friction_energy(x_next[None], problem.x_current, friction)
-    return energy[0] / problem.masses.sum()
+    loss = energy[0] / problem.masses.sum()
+    return loss if friction is None else loss + friction_loss(x_next, problem, friction)
+
+
+def friction_loss(x_next: torch.Tensor, problem: StepProblem, friction: FrictionContact) -> torch.Tensor:
+    """Friction energy per kilogram (0-d tensor, J/kg) of x_next (V, 3) against the frame's contacts."""
+    return friction_energy(x_next[None], problem.x_current, friction)[0] / problem.masses.sum()

@@ -51,7 +51,7 @@ from cha_core.dynamics.features import (BodyFrame, BodySurface, FeatureConfig, G
 from cha_core.dynamics.graph import StrainLimiter
 from cha_core.dynamics.inference import DEFAULT_PROJECTION_CLEARANCE_M, Projection
 from cha_core.dynamics.loss import (DEFAULT_COLLISION_DEPTH_CLIP_M, DEFAULT_FRICTION_DISTANCE_M,
-                                    DEFAULT_FRICTION_STIFFNESS, GarmentPhysics, friction_contact, physics_loss,
+                                    DEFAULT_FRICTION_STIFFNESS, GarmentPhysics, friction_contact, friction_loss, physics_loss,
                                     step_problem)
 from cha_core.dynamics.model import ClothDynamicsNet, LevelConfig, ModelConfig, integrate, parameter_count
 from cha_core.dynamics.sequences import (DEFAULT_CLIPS, DEFAULT_GARMENTS, HELD_OUT_CLIPS, HELD_OUT_SEED_START,
@@ -229,8 +229,8 @@ class Trainer:
         loss = physics_loss(x_next, problem, clip, friction)
         with torch.no_grad():
             guess = integrate(rollout.x_current, rollout.x_previous, torch.zeros_like(acceleration), sequence.dt)
-            inertial = physics_loss(guess, problem, clip, friction)
-            frictionless = inertial if friction is None else physics_loss(guess, problem, clip)
+            frictionless = physics_loss(guess, problem, clip)
+            inertial = frictionless if friction is None else frictionless + friction_loss(guess, problem, friction)
         inside = float(np.mean(inputs.proximity.signed_distance < 0.0))
         projected = x_next.detach().numpy()
         if np.all(np.isfinite(projected)):
