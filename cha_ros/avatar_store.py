@@ -7,7 +7,7 @@ sub `avatar_edit` (std_msgs/String) when `edits` is on: one JSON (or YAML) edit 
 {"op": "material", "garment": "tshirt", "preset": "denim"},
 {"op": "resize", "garment": "pants", "looser_m": 0.01, "longer_m": 0.05} or
 {"op": "swap", "garment": "dress", "from": "/path/other_avatar.npz"}
-(cha_core.cloth.editing.apply_edit). The edited avatar (version + 1) is published latched on
+(cha_core.editing.operations.apply_edit). The edited avatar (version + 1) is published latched on
 `avatar` (and saved, with `save_dir`); a bad command is logged, reported on /diagnostics and
 ignored.
 """
@@ -119,7 +119,7 @@ class AvatarStore(Node):
         self.diagnostics.ok("saved", saved=len(self.saved), last_file=str(path))
 
     def on_edit(self, msg) -> None:
-        from cha_core.cloth.editing import apply_edit
+        from cha_core.editing.operations import apply_edit
 
         command = parse_edit_command(msg.data)
         if self.current is None:

@@ -14,9 +14,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("cha_ros.recorder", "record topics into a rosbag2 MCAP directory"),
     "data": ("cha_ros.data_cli", "generate data: cha data {demo,recon,seg,dynamics,preview}"),
     "train": ("cha_ros.train_cli", "train a network: cha train {dynamics}"),
-    "motion": ("cha_core.body.motion.library", "motion clips: cha motion {list,errors}"),
+    "motion": ("cha_core.motion.library", "motion clips: cha motion {list,errors}"),
     "edit": ("cha_ros.edit_cli", "clothing editing: cha edit {list,swap,resize,material}"),
-    "bench": ("cha_ros.bench", "benchmarks: cha bench {latency,render,hps,...}"),
+    "bench": ("cha_bench.cli", "benchmarks: cha bench {latency,render,hps,...}"),
 }
 
 

@@ -1,4 +1,4 @@
-"""`cha edit`: clothing editing on saved avatars (cha_core.cloth.editing).
+"""`cha edit`: clothing editing on saved avatars (cha_core.editing.operations).
 
     cha edit list IN.npz
     cha edit swap --from A.npz --garment tshirt --onto B.npz --out C.npz
@@ -18,7 +18,7 @@ from cha_core.avatar import save_avatar
 
 
 def _parser() -> argparse.ArgumentParser:
-    from cha_core.cloth.editing import MATERIAL_PARAMETERS
+    from cha_core.editing.operations import MATERIAL_PARAMETERS
     from cha_core.garments import MATERIAL_PRESETS
 
     parser = argparse.ArgumentParser(prog="cha edit", description=__doc__.split("\n")[0])
@@ -52,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _print_list(avatar) -> None:
-    from cha_core.cloth.editing import describe_garments
+    from cha_core.editing.operations import describe_garments
 
     print(f"avatar {avatar.avatar_id!r} v{avatar.version}: body {len(avatar.body.vertices)} vertices, "
           f"{len(avatar.garments)} garment(s)")
@@ -74,7 +74,7 @@ def _write_preview(avatar, path: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cha_core.cloth.editing import MATERIAL_PARAMETERS, apply_edit
+    from cha_core.editing.operations import MATERIAL_PARAMETERS, apply_edit
     from cha_ros.avatar_store import read_avatar_file
 
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)

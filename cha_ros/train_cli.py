@@ -7,7 +7,7 @@ from cha_ros.cli import dispatch
 TRAINERS: dict[str, tuple[str, str]] = {
     "dynamics": ("cha_core.dynamics.train", "dual-layer KNN graph cloth network, physics self-supervision"),
     "recon": ("cha_core.recon.train", "normal network + multi-frame implicit SDF of the canonical avatar"),
-    "seg": ("cha_core.cloth.segmentation", "2D clothing segmentation U-Net on the seg set's renders"),
+    "seg": ("cha_core.separation.segmentation", "2D clothing segmentation U-Net on the seg set's renders"),
 }
 
 

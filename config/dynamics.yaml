@@ -36,7 +36,7 @@
     frame_id: world
     # Simulated garments the network steps at once, each on its own thread with torch_threads
     # intra-op threads (1: one after the other). Two garments on 2 cores: 8k vertices in 31 ms
-    # instead of 53 (python -m cha_core.dynamics.timing, docs/dynamics.md).
+    # instead of 53 (python -m cha_bench.dynamics.timing, docs/dynamics.md).
     garment_threads: 2
     # torch intra-op threads (1: the graph's nodes share the cores).
     torch_threads: 1

@@ -45,24 +45,24 @@ nodes:
       backend: mediapipe
 
   - name: frame_selector
-    module: cha_ros.frame_selector
+    module: cha_ros.selection_node
     params_files: [frame_selector.yaml]
 
   # The person's body model fit (its shape; the file's garments are not used).
   - name: reconstructor
-    module: cha_ros.reconstructor
+    module: cha_ros.recon_node
     params_files: [reconstructor.yaml]
     params:
       body_avatar: bags/demo_avatar.npz
 
   - name: segmenter
-    module: cha_ros.segmenter
+    module: cha_ros.separation_node
     params_files: [segmenter.yaml]
     params:
       body_avatar: bags/demo_avatar.npz
 
   - name: recovery
-    module: cha_ros.recovery
+    module: cha_ros.recovery_node
     params_files: [recovery.yaml]
 
   # Saves every new avatar (and applies /avatar_edit commands to it).

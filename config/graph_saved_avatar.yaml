@@ -43,7 +43,7 @@ nodes:
       backend: mediapipe
 
   - name: frame_selector
-    module: cha_ros.frame_selector
+    module: cha_ros.selection_node
     params_files: [frame_selector.yaml]
 
   # Garments by the dynamics network + global optimisation (config/dynamics.yaml: solver, checkpoint).

@@ -3,7 +3,7 @@
 # (segmented_avatar, cha_msgs/AvatarModel, latched) and the labelled mesh (labelled_mesh, latched).
 /**:
   ros__parameters:
-    # Clothing segmentation checkpoint; empty = the shipped cha_core/cloth/weights/segmentation.pt.
+    # Clothing segmentation checkpoint; empty = the shipped cha_core/separation/weights/segmentation.pt.
     segmentation_weights: ""
     # Avatar .npz whose anny body and skeleton the person was reconstructed around (its
     # garments are ignored); empty = the mean anny body. Use the reconstructor's body_avatar.

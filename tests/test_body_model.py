@@ -14,7 +14,7 @@ os.environ.setdefault("ANNY_CACHE_DIR", str(ROOT / ".cache" / "anny"))
 
 from cha_core.avatar.model import load_avatar, save_avatar  # noqa: E402
 from cha_core.body.anny_backend import ANNY_TO_CANONICAL, AnnyBody  # noqa: E402
-from cha_core.body.body_avatar import make_body_avatar  # noqa: E402
+from cha_core.avatar.body_avatar import make_body_avatar  # noqa: E402
 from cha_core.body.kinematics import axis_angle_to_matrix, linear_blend_skinning  # noqa: E402
 
 CACHE = Path(os.environ["ANNY_CACHE_DIR"])

@@ -1,7 +1,7 @@
 """Helpers of `cha bench cloth --part segmentation`: body yaw seen by a camera, keyframe choice."""
 import numpy as np
 
-from cha_core.cloth.bench_segmentation import BenchFrame, camera_yaw, choose_keyframes
+from cha_bench.separation import BenchFrame, camera_yaw, choose_keyframes
 from cha_core.render import orbit_camera
 
 

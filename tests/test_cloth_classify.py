@@ -6,9 +6,9 @@ import pytest
 
 os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
-from cha_core.cloth.classify import (CLASS_COUNT, ClassifyConfig, KeyframeView, classify_mesh, face_labels,
-                                     garment_regions, label_vertices, one_hot_probabilities, pose_into_keyframes,
-                                     sample_bilinear, skin_canonical_mesh, vertex_class_scores)
+from cha_core.separation.classify import (CLASS_COUNT, ClassifyConfig, KeyframeView, classify_mesh, face_labels,
+                                          garment_regions, label_vertices, one_hot_probabilities, pose_into_keyframes,
+                                          sample_bilinear, skin_canonical_mesh, vertex_class_scores)
 from cha_core.data.frames import orbit_cameras, sample_poses
 from cha_core.data.subjects import make_subject
 from cha_core.render import CLASS_IDS, Renderer

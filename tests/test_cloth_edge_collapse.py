@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from cha_core.cloth.edge_collapse import EdgeCollapseConfig, collapse_edges, vertex_mean_curvature
+from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges, vertex_mean_curvature
 from cha_core.garments.geometry import boundary_loops, edges_with_counts
 from cha_core.physics.scenes import grid_cloth
 

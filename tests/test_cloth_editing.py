@@ -1,4 +1,4 @@
-"""Clothing editing (cha_core.cloth.editing): try-on onto a larger body, resizing, material change,
+"""Clothing editing (cha_core.editing.operations): try-on onto a larger body, resizing, material change,
 save/load round trip, bad inputs, and the dynamics network animating a swapped garment."""
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import torch
 
 from cha_core.avatar import load_avatar, save_avatar
 from cha_core.body.anny_backend import AnnyBody
-from cha_core.body.body_avatar import make_body_avatar
-from cha_core.cloth.editing import (apply_edit, change_material, describe_garments, find_garment, hem_height,
-                                    resize_garment, swap_garment)
+from cha_core.avatar.body_avatar import make_body_avatar
+from cha_core.editing.operations import (apply_edit, change_material, describe_garments, find_garment, hem_height,
+                                         resize_garment, swap_garment)
 from cha_core.garments import GarmentBody, GarmentSize, make_garment
 from cha_core.garments.geometry import SurfaceQuery, boundary_loops, corner_angles, edges_with_counts
 from cha_core.garments.templates import MIN_CLEARANCE_M

@@ -7,7 +7,7 @@ import trimesh
 
 os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
-from cha_core.cloth.inner_body import InnerBodyConfig, build_inner_body, head_vertices
+from cha_core.separation.inner_body import InnerBodyConfig, build_inner_body, head_vertices
 from cha_core.data.subjects import make_subject
 from cha_core.garments import GarmentBody
 from cha_core.garments.geometry import SurfaceQuery

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from cha_core.avatar.model import GarmentData, MeshData
-from cha_core.cloth.bench_recovery import bunch_wrinkles
-from cha_core.cloth.edge_collapse import EdgeCollapseConfig
-from cha_core.cloth.recovery import RecoveryConfig, clean_mesh, recover_garment, recover_rest_state
+from cha_bench.recovery import bunch_wrinkles
+from cha_core.recovery.edge_collapse import EdgeCollapseConfig
+from cha_core.recovery.rest_state import RecoveryConfig, clean_mesh, recover_garment, recover_rest_state
 from cha_core.garments import MATERIAL_PRESETS
 from cha_core.metrics import max_penetration_depth
 from cha_core.physics.scenes import capsule_body
@@ -135,8 +135,8 @@ ANNY_CACHE = os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirnam
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir(ANNY_CACHE), reason="anny cache (.cache/anny) not built")
 def test_wrinkled_data_engine_tshirt_loses_its_wrinkle_energy():
-    from cha_core.body.body_avatar import make_body_avatar
-    from cha_core.cloth.edge_collapse import EdgeCollapseConfig, collapse_edges
+    from cha_core.avatar.body_avatar import make_body_avatar
+    from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges
     from cha_core.garments import make_garment
     from cha_core.garments.geometry import SurfaceQuery
 

@@ -7,10 +7,10 @@ import torch
 
 os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
-from cha_core.cloth.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, AugmentConfig, Segmenter,
-                                         SegmentationNet, SegmentationNetConfig, SegTrainConfig, SegTrainer,
-                                         augment_batch, class_weights, confusion_matrix, load_seg_images,
-                                         main, segmentation_scores, split_by_subject)
+from cha_core.separation.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, AugmentConfig, Segmenter,
+                                              SegmentationNet, SegmentationNetConfig, SegTrainConfig, SegTrainer,
+                                              augment_batch, class_weights, confusion_matrix, load_seg_images,
+                                              main, segmentation_scores, split_by_subject)
 from cha_core.data.sets import FrameSetConfig, generate_frame_set
 
 

@@ -10,10 +10,10 @@ import trimesh
 
 os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
-from cha_core.cloth.bench_recovery import bunch_wrinkles
-from cha_core.cloth.classify import CLASS_COUNT, GarmentRegion, exclusive_outfit_scores, one_hot_probabilities
-from cha_core.cloth.recovery import AvatarRecoveryConfig, RecoveryConfig, recover_avatar
-from cha_core.cloth.separation import Keyframe, SeparationConfig, garment_type_of, separate_clothing
+from cha_bench.recovery import bunch_wrinkles
+from cha_core.separation.classify import CLASS_COUNT, GarmentRegion, exclusive_outfit_scores, one_hot_probabilities
+from cha_core.recovery.rest_state import AvatarRecoveryConfig, RecoveryConfig, recover_avatar
+from cha_core.separation.separate import Keyframe, SeparationConfig, garment_type_of, separate_clothing
 from cha_core.data.frames import orbit_cameras
 from cha_core.data.subjects import a_pose_params, make_subject
 from cha_core.drive.poser import AvatarPoser

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cha_core.body.motion.library import CMU_DIRECTORY
+from cha_core.motion.library import CMU_DIRECTORY
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.skipif(not CMU_DIRECTORY.is_dir(), reason=f"real CMU data absent ({CMU_DIRECTORY})")

@@ -163,7 +163,7 @@ def test_triangle_soup_gathers_corners_in_order():
 
 @pytest.fixture(scope="module")
 def body_avatar():
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
 
     avatar = make_body_avatar(None, "test-body")
     avatar.garments.append(tight_top(avatar))

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from cha_core.dynamics import LevelConfig, ModelConfig
-from cha_core.dynamics.baselines import (NEVER_REBUILD, POSE_FEATURES, PoseMLPBaseline, PoseMLPConfig, SkinnedMotion,
-                                         TopologyTrainer, mesh_edges, pose_features, topology_coarse_edges,
-                                         topology_feature_config)
+from cha_bench.dynamics.baselines import (NEVER_REBUILD, POSE_FEATURES, PoseMLPBaseline, PoseMLPConfig, SkinnedMotion,
+                                          TopologyTrainer, mesh_edges, pose_features, topology_coarse_edges,
+                                          topology_feature_config)
 from cha_core.dynamics.features import FeatureConfig
-from cha_core.dynamics.bench import BenchConfig, Cache, DynamicsBench, held_out_split, report
+from cha_bench.dynamics.bench import BenchConfig, Cache, DynamicsBench, held_out_split, report
 from cha_core.dynamics.sequences import SequenceRecipe, TrainingSequence
 from cha_core.dynamics.train import TrainConfig, Trainer
 from cha_core.garments import MATERIAL_PRESETS, GarmentSize

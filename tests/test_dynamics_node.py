@@ -37,7 +37,7 @@ FRAME_NS = 33_333_333
 
 @pytest.fixture(scope="module")
 def clothed_avatar():
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
 
     avatar = make_body_avatar(None, "driver-test")
     avatar.garments.append(tight_top(avatar))

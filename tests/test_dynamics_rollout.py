@@ -22,7 +22,7 @@ DT = 1.0 / 30.0
 
 
 def _has_clip(name: str) -> bool:
-    from cha_core.body.motion.library import clip_sources
+    from cha_core.motion.library import clip_sources
 
     return name in clip_sources()
 
@@ -145,7 +145,7 @@ def test_shipped_checkpoint_records_how_it_was_made():
 @pytest.mark.slow
 @needs_cmu_clip
 def test_shipped_checkpoint_rollout_on_a_held_out_clip_and_body():
-    from cha_core.dynamics.evaluate import evaluate_rollout
+    from cha_bench.dynamics.evaluate import evaluate_rollout
     from cha_core.dynamics.sequences import build_sequences, held_out_recipe
 
     sequence = build_sequences(held_out_recipe(61, garments=("tshirt",), clips=("cmu_131_01",)),
@@ -212,7 +212,7 @@ def test_garments_on_threads_step_exactly_as_one_after_the_other():
 
 
 def test_speed_timing_of_tshirt_and_pants_at_a_vertex_count():
-    from cha_core.dynamics.timing import outfit_motion, time_dynamics
+    from cha_bench.dynamics.timing import outfit_motion, time_dynamics
 
     for count in (1200, 10000):  # down- and upsampled from the ~8.7k native vertices
         motion = outfit_motion(count, frames=6)

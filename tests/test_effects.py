@@ -10,7 +10,7 @@ import trimesh
 from cha_core.avatar.model import GarmentData, MeshData
 from cha_core.effects import (EFFECTS, BodyMotion, EffectsConfig, LayerGap, PlannedStepper, analyze_garments,
                               body_motion, layer_gap, plan_frame, project_out_of_body, view_fraction)
-from cha_core.effects.bench import Run, Scene, layer_violation_percent
+from cha_bench.effects import Run, Scene, layer_violation_percent
 from cha_core.garments.geometry import SurfaceQuery, compact
 from cha_core.physics import SolverConfig
 from cha_core.physics.scenes import sphere_body

@@ -16,7 +16,7 @@ EXPECTED_LOOPS = {"tshirt": 4, "longsleeve": 4, "tanktop": 4, "pants": 3, "short
 
 @pytest.fixture(scope="module")
 def body():
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
 
     return GarmentBody.from_avatar(make_body_avatar(None, "garment-test"))
 

@@ -21,7 +21,7 @@ FACING_CAMERA = Rotation.from_euler("x", np.pi)
 
 @pytest.fixture(scope="module")
 def body():
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
 
     avatar = make_body_avatar(None, "test-hps")
     model, vertices = keypoint_model_from_avatar(avatar)
@@ -30,7 +30,7 @@ def body():
 
 @pytest.fixture(scope="module")
 def walk():
-    from cha_core.body.motion.library import load_clip
+    from cha_core.motion.library import load_clip
 
     return load_clip("deepmimic_walk")
 

@@ -42,8 +42,8 @@ def test_camera_solvers_recover_a_known_placement():
 
 @pytest.fixture(scope="module")
 def rendered():
-    from cha_core.body.motion.library import load_clip
-    from cha_core.hps.evaluate import BodyScene
+    from cha_core.motion.library import load_clip
+    from cha_bench.hps import BodyScene
 
     clip = load_clip("deepmimic_walk")
     scene = BodyScene(seed=3)

@@ -11,12 +11,12 @@ from scipy.spatial.transform import Rotation
 
 os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
 
-from cha_core.body.motion import library  # noqa: E402
-from cha_core.body.motion.bvh import CMU_JOINT_MAP, load_bvh  # noqa: E402
-from cha_core.body.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic  # noqa: E402
-from cha_core.body.motion.retarget import (  # noqa: E402
-    CHAIN_BONES, SourceMotion, bone_angle_errors_deg, clip_joint_positions, joint_errors_mm,
-    quaternion_slerp, retarget)
+from cha_core.motion import library  # noqa: E402
+from cha_core.motion.bvh import CMU_JOINT_MAP, load_bvh  # noqa: E402
+from cha_core.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic  # noqa: E402
+from cha_core.motion.retarget import (  # noqa: E402
+                                      CHAIN_BONES, SourceMotion, bone_angle_errors_deg, clip_joint_positions, joint_errors_mm,
+                                      quaternion_slerp, retarget)
 from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS  # noqa: E402
 
 CMU_CLIP = library.CMU_DIRECTORY / "scaled_131_01.bvh"
@@ -224,7 +224,7 @@ def test_library_lists_and_sorts_clips(capsys):
 
 
 def test_hinge_axis_and_twist_put_the_flexion_axis_on_the_source_elbow():
-    from cha_core.body.motion.retarget import hinge_axis, minimal_rotation, twist_to_hinge
+    from cha_core.motion.retarget import hinge_axis, minimal_rotation, twist_to_hinge
 
     axis = np.array([-np.sqrt(0.75), 0.0, 0.5])   # CMU's left elbow: 30 deg off the lateral axis
     angles = np.radians(np.linspace(5.0, 110.0, 20))[:, None]

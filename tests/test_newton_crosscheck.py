@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from cha_core.garments.materials import MATERIAL_PRESETS
+from cha_core.avatar.materials import MATERIAL_PRESETS
 from cha_core.metrics import signed_distances
 from cha_core.physics import SolverConfig
-from cha_core.physics_crosscheck.newton_reference import flattened_panels, newton_material
-from cha_core.physics_crosscheck.sweep import drape_scene, run_sweep, simulate_newton, simulate_ours
+from cha_bench.physics.newton_reference import flattened_panels, newton_material
+from cha_bench.physics.sweep import drape_scene, run_sweep, simulate_newton, simulate_ours
 
 newton = pytest.importorskip("newton", reason="newton is not installed (pip install newton==1.8.0)")
-from cha_core.physics_crosscheck.newton_reference import NewtonConfig  # noqa: E402
+from cha_bench.physics.newton_reference import NewtonConfig  # noqa: E402
 
 
 def test_material_mapping_matches_stvk_small_strain_stiffness():

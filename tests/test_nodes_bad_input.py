@@ -22,7 +22,7 @@ from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
 from cha_core.body.smplx_layout import SmplxParams  # noqa: E402
 from cha_ros.conversions import array_to_image, body_params_to_msg, ns_to_stamp, stamp_to_ns  # noqa: E402
-from cha_ros.frame_selector import FrameSelectorNode  # noqa: E402
+from cha_ros.selection_node import FrameSelectorNode  # noqa: E402
 from cha_ros.hps_node import HpsNode  # noqa: E402
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY, RELIABLE_QUEUE  # noqa: E402
 

@@ -8,7 +8,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_simulated_shorts_follow_the_body_without_penetration():
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.drive.poser import AvatarPoser
     from cha_core.garments import make_garment
     from cha_core.metrics import collision_rate_gaps
@@ -31,7 +31,7 @@ def test_simulated_shorts_follow_the_body_without_penetration():
 
 
 def test_bad_garment_index_is_rejected():
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.physics.sequence import simulate_reference
 
     avatar = make_body_avatar(None, "sequence-test")

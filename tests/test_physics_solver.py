@@ -201,7 +201,7 @@ ANNY_CACHE = os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirnam
 
 @pytest.mark.skipif(not os.path.isdir(ANNY_CACHE), reason="anny cache (.cache/anny) not built")
 def test_tshirt_settles_on_the_anny_body():
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.garments import make_garment
 
     avatar = make_body_avatar(None, "physics-test")

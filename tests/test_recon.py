@@ -249,7 +249,7 @@ def test_skin_weight_and_surface_inputs_reject_nan():
 
 
 def test_bench_metrics_on_concentric_spheres():
-    from cha_core.recon.bench import evaluate_mesh, frame_choice
+    from cha_bench.recon.bench import evaluate_mesh, frame_choice
     from cha_core.render import Renderer
 
     vertices, faces = _sphere(0.3, centre=(0.0, 1.0, 0.0))

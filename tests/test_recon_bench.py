@@ -10,13 +10,13 @@ import torch
 os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
 
 from cha_core.body.anny_backend import AnnyBody
-from cha_core.body.body_avatar import make_body_avatar
+from cha_core.avatar.body_avatar import make_body_avatar
 from cha_core.body.kinematics import axis_angle_to_matrix
 from cha_core.data.subjects import a_pose_params
-from cha_core.recon.bench import NormalCache, coarse_for, frame_choice, pose_sparse
-from cha_core.recon.bench_samba import (SAMBA_DIR, FitConfig, PoseModel, area_sample, fit_pose, keyframe_choice,
-                                        load_samba, lowered_arms, pool_frames, robust_distance, samba_frames,
-                                        scan_labels)
+from cha_bench.recon.bench import NormalCache, coarse_for, frame_choice, pose_sparse
+from cha_bench.recon.samba import (SAMBA_DIR, FitConfig, PoseModel, area_sample, fit_pose, keyframe_choice,
+                                   load_samba, lowered_arms, pool_frames, robust_distance, samba_frames,
+                                   scan_labels)
 from cha_core.recon.frames import KeyframeBatch
 from cha_core.recon.model import NormalNet, NormalNetConfig
 from cha_core.recon.surface import ExtractionConfig

@@ -80,7 +80,7 @@ def test_both_stages_lower_the_loss_and_resume(cache, tmp_path):
 
 
 def test_make_keyframes_reproduces_the_cached_frames(cache, data_dir, anny):
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.data import ReconDataset
     from cha_core.recon.frames import scaled_camera
     from cha_core.recon.reconstruct import make_keyframes

@@ -22,7 +22,7 @@ from cha_core.avatar import load_avatar  # noqa: E402
 from cha_ros.bag import BagReader  # noqa: E402
 from cha_ros.conversions import get_message, keyframe_inputs_from_msg, mesh_from_msg, stamp_to_ns  # noqa: E402
 from cha_ros.node_tools import LATCHED  # noqa: E402
-from cha_ros.reconstructor import ReconstructorNode, select_evenly, shipped_implicit_path  # noqa: E402
+from cha_ros.recon_node import ReconstructorNode, select_evenly, shipped_implicit_path  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -25,8 +25,8 @@ from test_reconstructor_node import demo_keyframe_set  # noqa: E402
 from cha_core.avatar import MeshData, load_avatar  # noqa: E402
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message, mesh_from_msg, mesh_to_msg  # noqa: E402
 from cha_ros.node_tools import LATCHED, LatestWorker  # noqa: E402
-from cha_ros.recovery import RecoveryNode  # noqa: E402
-from cha_ros.segmenter import SegmenterNode  # noqa: E402
+from cha_ros.recovery_node import RecoveryNode  # noqa: E402
+from cha_ros.separation_node import SegmenterNode  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

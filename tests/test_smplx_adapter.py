@@ -25,7 +25,7 @@ J = {name: index for index, name in enumerate(SMPLX_BODY_JOINTS)}
 @pytest.fixture(scope="module")
 def skeleton(tmp_path_factory):
     """The skeleton as the body driver sees it: read back from an avatar file."""
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
 
     avatar = make_body_avatar({"height": 0.7, "weight": 0.4}, "adapter-test")
     return load_avatar(save_avatar(avatar, tmp_path_factory.mktemp("avatar") / "a.npz")).skeleton

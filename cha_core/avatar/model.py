@@ -15,7 +15,7 @@ import numpy as np
 from cha_core.body.kinematics import Skeleton
 
 if TYPE_CHECKING:
-    from cha_core.garments.materials import Material
+    from cha_core.avatar.materials import Material
 
 FILE_FORMAT_VERSION = 1
 
@@ -90,7 +90,7 @@ class GarmentData:
 
     def material(self) -> "Material":
         """The garment's cloth material as a cha_core.garments.Material (for the physics)."""
-        from cha_core.garments.materials import Material
+        from cha_core.avatar.materials import Material
 
         return Material(self.material_preset, self.density, self.lame_mu, self.lame_lambda,
                         self.bending_stiffness, self.thickness)

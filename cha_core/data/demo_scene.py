@@ -57,7 +57,7 @@ class DemoSequence:
 
 def build_subject(config: DemoConfig) -> Avatar:
     """The demo avatar: the default anny body wearing config.outfit (inner garments first)."""
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.garments import GarmentSize, make_garment
 
     avatar = make_body_avatar(None, avatar_id="demo_subject")
@@ -97,7 +97,7 @@ def demo_sequence(config: DemoConfig, avatar: Avatar) -> DemoSequence:
     height (so strides fit the legs), and the whole sequence is lifted so that the lowest
     vertex of the median frame touches the ground (y = 0).
     """
-    from cha_core.body.motion.library import load_clip
+    from cha_core.motion.library import load_clip
     from cha_core.body.smplx_adapter import smplx_joint_positions
     from cha_core.drive.poser import AvatarPoser
 

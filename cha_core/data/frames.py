@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cha_core.body.motion.library import list_clips, load_clip
+from cha_core.motion.library import list_clips, load_clip
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.data.subjects import Subject, a_pose_params, tpose_joints
 from cha_core.drive.poser import AvatarPoser

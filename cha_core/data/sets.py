@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from cha_core.avatar.model import Avatar, save_avatar
 from cha_core.body.anny_backend import AnnyBody
-from cha_core.body.motion.library import list_clips, load_clip
+from cha_core.motion.library import list_clips, load_clip
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.data import storage
 from cha_core.data.frames import FRAME_CHANNELS, render_subject, sample_poses

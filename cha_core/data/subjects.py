@@ -22,7 +22,7 @@ import torch
 
 from cha_core.avatar.model import Avatar, GarmentData
 from cha_core.body.anny_backend import AnnyBody
-from cha_core.body.body_avatar import make_body_avatar
+from cha_core.avatar.body_avatar import make_body_avatar
 from cha_core.body.smplx_adapter import smplx_joint_positions
 from cha_core.body.smplx_layout import NUM_BODY_JOINTS, SMPLX_BODY_JOINTS, SmplxParams
 from cha_core.garments import GarmentBody, GarmentSize, make_garment, sample_material, sample_size

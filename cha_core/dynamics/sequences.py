@@ -102,7 +102,7 @@ def build_sequences(recipe: list[SequenceRecipe], progress: bool = True, keep_sk
     """Build each recipe's body and garment motion (a few seconds per sequence); keep_skinned
     stores the skinned garment of every frame (evaluation)."""
     from cha_core.body.anny_backend import AnnyBody
-    from cha_core.body.motion.library import load_clip
+    from cha_core.motion.library import load_clip
     from cha_core.data import make_subject
     from cha_core.data.subjects import tpose_joints
     from cha_core.drive.poser import AvatarPoser

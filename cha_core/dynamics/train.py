@@ -407,7 +407,7 @@ def evaluate_checkpoint(checkpoint: Path, frames: int, garments: tuple[str, ...]
                         tether_slack: float = Projection().tether_slack) -> str:
     """The held-out rollout table of a checkpoint (evaluate.py), one cotton material per garment;
     "network" ends each step with Projection(tether_slack=tether_slack), "raw net" with none."""
-    from cha_core.dynamics.evaluate import evaluate_rollout, format_reports
+    from cha_bench.dynamics.evaluate import evaluate_rollout, format_reports
     from cha_core.dynamics.inference import ClothDynamics
     from cha_core.dynamics.sequences import held_out_recipe
     from cha_core.garments import MATERIAL_PRESETS

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from cha_core.avatar.model import Avatar, GarmentData, MeshData
 from cha_core.body.kinematics import Skeleton
 from cha_core.garments import geometry
-from cha_core.garments.materials import Material, resolve_material
+from cha_core.avatar.materials import Material, resolve_material
 
 GARMENT_TYPES = ("tshirt", "longsleeve", "tanktop", "pants", "shorts", "skirt", "dress")
 GARMENT_LAYERS = {"tshirt": 1, "longsleeve": 1, "tanktop": 1, "pants": 0, "shorts": 0,
@@ -484,7 +484,7 @@ def make_garment(garment_type: str, body: Avatar | GarmentBody, size: GarmentSiz
     Returns:
         GarmentData with the rest mesh (vertices float32, normals, skin weights), material and layer.
     """
-    from cha_core.garments.materials import sample_material
+    from cha_core.avatar.materials import sample_material
 
     if garment_type not in GARMENT_TYPES:
         raise ValueError(f"unknown garment type {garment_type!r}; types are {GARMENT_TYPES}")

@@ -228,7 +228,7 @@ class MediaPipeHps:
         if self.config.keyframe_interval < 1:
             raise ValueError(f"keyframe_interval must be >= 1, got {self.config.keyframe_interval}")
         if keypoint_model is None:
-            from cha_core.body.body_avatar import make_body_avatar
+            from cha_core.avatar.body_avatar import make_body_avatar
 
             keypoint_model, _ = keypoint_model_from_avatar(make_body_avatar(None, "hps-default"))
         self.keypoint_model = keypoint_model

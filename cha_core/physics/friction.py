@@ -11,7 +11,7 @@ term. Under a steady tangential force per kilogram f the slip settles at f / κ 
 the garments over it (they drift down and lag).
 
 A quadratic stands in for Coulomb's |slip|-proportional friction because it has no kink at zero
-slip, which keeps the training gradients smooth; the recovery stage (cha_core/cloth/recovery.py)
+slip, which keeps the training gradients smooth; the recovery stage (cha_core/recovery/rest_state.py)
 uses the same form against the rest state.
 """
 from __future__ import annotations

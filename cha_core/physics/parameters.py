@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import torch
 
-from cha_core.garments.materials import Material
+from cha_core.avatar.materials import Material
 from cha_core.physics.checks import check_finite
 
 

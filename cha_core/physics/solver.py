@@ -59,7 +59,7 @@ import torch
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
-from cha_core.garments.materials import Material
+from cha_core.avatar.materials import Material
 from cha_core.physics.checks import check_finite
 from cha_core.physics.collision import (DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS,
                                         BodyContact, body_contacts)

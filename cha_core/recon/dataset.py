@@ -23,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from cha_core.body.anny_backend import AnnyBody
-from cha_core.body.body_avatar import make_body_avatar
+from cha_core.avatar.body_avatar import make_body_avatar
 from cha_core.data import storage
 from cha_core.data.loaders import ReconDataset
 from cha_core.recon.frames import KeyframeBatch, render_body_prior, resize_images, resize_normals, scaled_camera

@@ -108,8 +108,8 @@ def with_vertices(garment: GarmentData, body, vertices: np.ndarray, faces: np.nd
 
 
 def build_scenes(frames: int, edge_m: float) -> tuple[dict[str, Scene], object]:
-    from cha_core.body.body_avatar import make_body_avatar
-    from cha_core.body.motion.library import load_clip
+    from cha_core.avatar.body_avatar import make_body_avatar
+    from cha_core.motion.library import load_clip
     from cha_core.drive.poser import AvatarPoser
     from cha_core.garments import GarmentBody, GarmentSize, make_garment
     from cha_core.render import orbit_camera

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cha_core.garments.materials import Material
+from cha_core.avatar.materials import Material
 from cha_core.physics.collision import DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS
 from cha_core.physics.gravity import STANDARD_GRAVITY
 

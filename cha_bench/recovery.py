@@ -45,8 +45,8 @@ import pymeshlab
 import torch
 import trimesh
 
-from cha_core.cloth.edge_collapse import EdgeCollapseConfig, collapse_edges
-from cha_core.cloth.recovery import RecoveryConfig, RecoveryResult, recover_rest_state
+from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges
+from cha_core.recovery.rest_state import RecoveryConfig, RecoveryResult, recover_rest_state
 from cha_core.garments.geometry import largest_component, smooth_field, triangle_quality, vertex_normals
 
 SAMBA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "vlasic_samba"
@@ -118,7 +118,7 @@ def mean_distance_mm(a: np.ndarray, b: np.ndarray) -> float:
 
 def _synthetic_rows(garment_types: list[str], target_vertices: int, config: RecoveryConfig,
                     sweep: list[int]) -> tuple[list[list], list[list]]:
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.garments import make_garment
 
     avatar = make_body_avatar(None, "bench-cloth")
@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
             scan = trimesh.load(SAMBA / "mesh_0000.obj", process=False)
             decimation_rows += _decimation_rows("samba scan", np.asarray(scan.vertices, np.float64),
                                                 np.asarray(scan.faces, np.int64), args.budgets, args.samples)
-        from cha_core.body.body_avatar import make_body_avatar
+        from cha_core.avatar.body_avatar import make_body_avatar
         from cha_core.garments import make_garment
 
         shirt = make_garment("tshirt", make_body_avatar(None, "bench-cloth")).mesh

@@ -11,7 +11,7 @@ Metrics (ICON/ECON evaluator definitions, ../shared/ENVIRONMENT.md):
 Synthetic subjects (data/recon_test): in the canonical frame, against the subject's
 ground-truth outer surface (cha_core.recon.groundtruth); frames k = 0..N-1 take view k V / N
 of pose k mod P, so several poses and yaws are mixed, as keyframes are; the body prior is the
-subject's true body. Samba (cha_core.recon.bench_samba): the anny body is fitted to the scans
+subject's true body. Samba (cha_bench.recon.samba): the anny body is fitted to the scans
 (the stand-in for HPS), the scans are rendered from orbit views, and the canonical
 reconstruction is posed back by LBS into every pool frame and compared with that real mesh.
 
@@ -42,8 +42,8 @@ from tqdm import tqdm
 from cha_core.data.loaders import ReconDataset
 from cha_core.recon.dataset import PrepareConfig, SubjectCache, prepare_set
 from cha_core.recon.groundtruth import ClothedSurface
-from cha_core.recon.bench_samba import (SAMBA_DIR, fit_body, keyframe_choice, load_samba, pool_frames,
-                                        render_views, samba_frames)
+from cha_bench.recon.samba import (SAMBA_DIR, fit_body, keyframe_choice, load_samba, pool_frames,
+                                   render_views, samba_frames)
 from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, ReconstructedMesh, Reconstructor, make_keyframes
 from cha_core.recon.surface import ExtractionConfig
 from cha_core.render import Mesh, Renderer, orbit_camera

@@ -29,14 +29,14 @@ import numpy as np
 
 from cha_core.avatar.model import Avatar, MeshData, check_triangle_mesh
 from cha_core.body.smplx_layout import SmplxParams
-from cha_core.cloth.classify import (ClassifyConfig, GarmentRegion, KeyframeView, garment_regions, label_vertices,
-                                     pose_into_keyframes, skin_canonical_mesh, vertex_class_scores)
-from cha_core.cloth.inner_body import InnerBodyConfig, build_inner_body
-from cha_core.cloth.segmentation import Segmenter, projected_box
+from cha_core.separation.classify import (ClassifyConfig, GarmentRegion, KeyframeView, garment_regions, label_vertices,
+                                          pose_into_keyframes, skin_canonical_mesh, vertex_class_scores)
+from cha_core.separation.inner_body import InnerBodyConfig, build_inner_body
+from cha_core.separation.segmentation import Segmenter, projected_box
 from cha_core.data.subjects import TYPICAL_PRESETS
 from cha_core.garments import GarmentBody, transfer_skin_weights
 from cha_core.garments.geometry import boundary_loops, vertex_normals
-from cha_core.garments.materials import resolve_material
+from cha_core.avatar.materials import resolve_material
 from cha_core.garments.templates import garment_with_material
 from cha_core.render import SEMANTIC_CLASSES, Camera, Renderer
 

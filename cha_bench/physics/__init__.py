@@ -1,5 +1,5 @@
 """Cross-checks of the cloth solver: an independent newton reference, a solver sweep, `cha bench physics`."""
-from cha_core.physics_crosscheck.newton_reference import (NewtonConfig, NewtonMaterial, NewtonReference,
-                                                          flattened_panels, newton_material)
+from cha_bench.physics.newton_reference import (NewtonConfig, NewtonMaterial, NewtonReference,
+                                                flattened_panels, newton_material)
 
 __all__ = ["NewtonConfig", "NewtonMaterial", "NewtonReference", "flattened_panels", "newton_material"]

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cha_core.body.motion.bvh import CMU_JOINT_MAP, load_bvh
-from cha_core.body.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic
-from cha_core.body.motion.retarget import OUTPUT_FPS, JointMap, MotionClip, SourceMotion, retarget
+from cha_core.motion.bvh import CMU_JOINT_MAP, load_bvh
+from cha_core.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic
+from cha_core.motion.retarget import OUTPUT_FPS, JointMap, MotionClip, SourceMotion, retarget
 
 SHARED_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 CMU_DIRECTORY = SHARED_DATA / "cmu_mocap"
@@ -143,9 +143,9 @@ def print_retarget_errors(fps: float) -> None:
     The direction error covers the limb and spine bones (thighs, shins, feet, upper arms,
     forearms, hands, spine, neck, head). The bones that only place a branch (pelvis -> hips,
     spine3 -> collars, collars -> shoulders) keep anny's rest geometry by design (see
-    cha_core/body/motion/retarget.py) and differ from the sources' by up to ~60°.
+    cha_core/motion/retarget.py) and differ from the sources' by up to ~60°.
     """
-    from cha_core.body.motion.retarget import bone_angle_errors_deg, joint_errors_mm
+    from cha_core.motion.retarget import bone_angle_errors_deg, joint_errors_mm
     from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS
 
     branch_bones = ("hip", "collar", "shoulder")

@@ -1,4 +1,4 @@
-"""Node `recovery`: the cloth-recovery stage (cha_core.cloth.recovery.recover_avatar). It takes
+"""Node `recovery`: the cloth-recovery stage (cha_core.recovery.rest_state.recover_avatar). It takes
 the segmenter's avatar (inner body + raw reconstructed garments), remeshes each garment by
 C = L × K edge collapse, recovers its rest state by static equilibrium on the inner body
 (Eq. 9–13), and publishes the animatable avatar latched on `avatar`, where the dynamics node
@@ -16,7 +16,7 @@ from cha_msgs.msg import AvatarModel
 from rclpy.node import Node
 
 from cha_core.avatar import Avatar
-from cha_core.cloth.recovery import AvatarRecoveryConfig, RecoveryConfig, recover_avatar
+from cha_core.recovery.rest_state import AvatarRecoveryConfig, RecoveryConfig, recover_avatar
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg
 from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, declare_torch_threads, guarded, run_node
 

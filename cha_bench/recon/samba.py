@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from cha_core.avatar.model import Avatar
 from cha_core.body.anny_backend import AnnyBody
-from cha_core.body.body_avatar import make_body_avatar
+from cha_core.avatar.body_avatar import make_body_avatar
 from cha_core.body.smplx_adapter import SmplxAdapter, SmplxPoseBatch
 from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS
 from cha_core.data.frames import orbit_cameras

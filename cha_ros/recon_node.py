@@ -18,7 +18,7 @@ from rclpy.node import Node
 
 from cha_core.avatar import MeshData
 from cha_core.avatar.model import load_avatar
-from cha_core.body.body_avatar import make_body_avatar
+from cha_core.avatar.body_avatar import make_body_avatar
 from cha_core.recon.model import FUSIONS, load_implicit, load_normal_net
 from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, Reconstructor, make_keyframes
 from cha_core.recon.surface import ExtractionConfig

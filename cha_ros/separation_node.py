@@ -1,4 +1,4 @@
-"""Node `segmenter`: the cloth-separation stage (cha_core.cloth.separation). It pairs the
+"""Node `segmenter`: the cloth-separation stage (cha_core.separation.separate). It pairs the
 reconstructor's canonical mesh with the keyframe set it was built from (same header stamp),
 separates the garments from the body by multi-frame joint segmentation (Eq. 8), builds the
 inner body, and publishes the result latched: an AvatarModel whose body is the inner body and
@@ -23,11 +23,11 @@ from rclpy.node import Node
 
 from cha_core.avatar import MeshData
 from cha_core.avatar.model import load_avatar
-from cha_core.body.body_avatar import make_body_avatar
-from cha_core.cloth.classify import ClassifyConfig
-from cha_core.cloth.inner_body import InnerBodyConfig
-from cha_core.cloth.segmentation import DEFAULT_WEIGHTS, Segmenter
-from cha_core.cloth.separation import SeparationConfig, keyframes_from_arrays, separate_clothing
+from cha_core.avatar.body_avatar import make_body_avatar
+from cha_core.separation.classify import ClassifyConfig
+from cha_core.separation.inner_body import InnerBodyConfig
+from cha_core.separation.segmentation import DEFAULT_WEIGHTS, Segmenter
+from cha_core.separation.separate import SeparationConfig, keyframes_from_arrays, separate_clothing
 from cha_core.render import SEMANTIC_CLASSES, Renderer
 from cha_ros.conversions import KeyframeInputs, avatar_to_msg, keyframe_inputs_from_msg, mesh_from_msg, mesh_to_msg, stamp_to_ns
 from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, declare_torch_threads, guarded, run_node
@@ -37,7 +37,7 @@ class SegmenterNode(Node):
     def __init__(self, **node_options):
         super().__init__("segmenter", **node_options)
         weights = declare(self, "segmentation_weights", "",
-                          "clothing segmentation checkpoint; empty: the shipped cha_core/cloth/weights/segmentation.pt")
+                          "clothing segmentation checkpoint; empty: the shipped cha_core/separation/weights/segmentation.pt")
         body_avatar = declare(self, "body_avatar", "", "avatar .npz whose anny body and skeleton the person was "
                               "reconstructed around (its garments are ignored); empty: the mean body")
         self.avatar_id_prefix = declare(self, "avatar_id_prefix", "reconstructed",

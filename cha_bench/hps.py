@@ -1,4 +1,4 @@
-"""`python -m cha_core.hps.evaluate` (`cha bench hps`): the MediaPipe HPS backend on rendered frames.
+"""`python -m cha_bench.hps` (`cha bench hps`): the MediaPipe HPS backend on rendered frames.
 
 Frames: the default anny body (skin only, no garments) posed by real motion clips, rendered by
 cha_core.render with a seeded AppearanceSampler from an orbit camera at several yaws (pinhole,
@@ -47,7 +47,7 @@ class BodyScene:
     """Renders the default anny body posed by SMPL-X parameters (skin only)."""
 
     def __init__(self, seed: int = 0):
-        from cha_core.body.body_avatar import make_body_avatar
+        from cha_core.avatar.body_avatar import make_body_avatar
         from cha_core.drive.poser import AvatarPoser
         from cha_core.render import AppearanceSampler, Renderer
 
@@ -86,7 +86,7 @@ def pck(points: np.ndarray, reference: np.ndarray, threshold_mm: float = 50.0) -
 @functools.lru_cache(maxsize=1)
 def overlay_poser():
     """Poser of the default body (the body the fit publishes), built once for all overlays."""
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.drive.poser import AvatarPoser
 
     return AvatarPoser(make_body_avatar(None, "hps-overlay"))
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
     from tqdm import tqdm
 
-    from cha_core.body.motion.library import load_clip
+    from cha_core.motion.library import load_clip
     from cha_core.hps.mediapipe_backend import HpsConfig, MediaPipeHps
 
     args.out.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,7 @@ into body preparation, then per garment feature building, the network and the en
 projection. With garments on several threads those parts overlap, and their sums exceed the
 wall time.
 
-    from cha_core.dynamics.timing import outfit_motion, time_dynamics
+    from cha_bench.dynamics.timing import outfit_motion, time_dynamics
     motion = outfit_motion(8000)
     print(time_dynamics(ClothDynamics(), motion, threads=2))
 """
@@ -90,7 +90,7 @@ def outfit_motion(total_vertices: int, clip: str = "cmu_131_01", frames: int = 4
     """Pants + T-shirt of subject `seed` through `frames` frames of `clip`, resampled to
     total_vertices together (shared in proportion to the garments' native vertex counts)."""
     from cha_core.body.anny_backend import AnnyBody
-    from cha_core.body.motion.library import load_clip
+    from cha_core.motion.library import load_clip
     from cha_core.data import make_subject
     from cha_core.data.subjects import tpose_joints
     from cha_core.drive.poser import AvatarPoser
@@ -159,13 +159,13 @@ def format_speed(reports: list[SpeedReport]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """python -m cha_core.dynamics.timing [--checkpoint PATH] [--vertices 2000,4000,...] [--threads 1,2]
+    """python -m cha_bench.dynamics.timing [--checkpoint PATH] [--vertices 2000,4000,...] [--threads 1,2]
     [--garment-threads 1,2]"""
     import argparse
 
     from cha_core.dynamics.inference import DEFAULT_CHECKPOINT, ClothDynamics
 
-    parser = argparse.ArgumentParser(prog="python -m cha_core.dynamics.timing", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m cha_bench.dynamics.timing", description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     parser.add_argument("--vertices", default=",".join(map(str, SPEED_VERTEX_COUNTS)),
                         help="total garment vertices (T-shirt + pants), comma-separated")

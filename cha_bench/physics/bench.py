@@ -25,8 +25,8 @@ from pathlib import Path
 import torch
 
 from cha_core.physics import SolverConfig
-from cha_core.physics_crosscheck.newton_reference import NewtonConfig
-from cha_core.physics_crosscheck.sweep import SweepRow, describe, garment_scene, run_sweep
+from cha_bench.physics.newton_reference import NewtonConfig
+from cha_bench.physics.sweep import SweepRow, describe, garment_scene, run_sweep
 
 TIGHT_REFERENCE = SolverConfig(tolerance=3e-2, max_iterations=200)
 OUR_SETTINGS = [SolverConfig(tolerance=3e-1, max_iterations=30), SolverConfig(tolerance=1e-1, max_iterations=10),

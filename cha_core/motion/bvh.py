@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cha_core.body.motion.retarget import Anchor, JointMap, SourceMotion
+from cha_core.motion.retarget import Anchor, JointMap, SourceMotion
 
 _AXIS_OF_CHANNEL = {"X": 0, "Y": 1, "Z": 2}
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cha_core.body.motion.retarget import Anchor, JointMap, SourceMotion
+from cha_core.motion.retarget import Anchor, JointMap, SourceMotion
 
 URDF_SCALE = 0.25
 """globalScaling of humanoid.urdf in pybullet's deep_mimic env (file units to metres)."""

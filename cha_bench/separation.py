@@ -3,7 +3,7 @@
 Held-out synthetic subjects (bench seed, not the training set's): each is rendered in the A-pose
 and `poses` clip poses from `views` orbit cameras. For K keyframes chosen among those frames by
 the frame selector's yaw coverage (cha_core.selection.coverage), the 2D network segments the K
-images, Eq. 8 labels the canonical mesh's vertices (cha_core.cloth.classify) and the labelled
+images, Eq. 8 labels the canonical mesh's vertices (cha_core.separation.classify) and the labelled
 mesh, posed and rendered, is compared with the renderer's ground-truth label maps in every
 frame ("all") and in the frames that were not keyframes ("held-out"). Ground-truth label maps
 as the probabilities give the projection's own ceiling. Knobs swept against time: the number of
@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cha_core.cloth.classify import (ClassifyConfig, KeyframeView, label_vertices, one_hot_probabilities,
-                                     pose_into_keyframes, vertex_class_scores)
-from cha_core.cloth.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, Segmenter, confusion_matrix, projected_box,
-                                         segmentation_scores)
+from cha_core.separation.classify import (ClassifyConfig, KeyframeView, label_vertices, one_hot_probabilities,
+                                          pose_into_keyframes, vertex_class_scores)
+from cha_core.separation.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, Segmenter, confusion_matrix, projected_box,
+                                              segmentation_scores)
 from cha_core.data.frames import orbit_cameras, sample_poses
 from cha_core.data.sets import item_seed
 from cha_core.data.subjects import make_subject

@@ -20,11 +20,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from cha_core.garments.materials import MATERIAL_PRESETS, Material
+from cha_core.avatar.materials import MATERIAL_PRESETS, Material
 from cha_core.metrics import chamfer_distance, collision_rate_gaps, frame_energy, max_penetration_depth
 from cha_core.physics import ClothParameters, ClothSolver, ClothState, ClothTopology, SolverConfig
 from cha_core.physics.scenes import grid_cloth, sphere_body
-from cha_core.physics_crosscheck.newton_reference import NewtonConfig, NewtonReference
+from cha_bench.physics.newton_reference import NewtonConfig, NewtonReference
 
 DEFAULT_DT = 1.0 / 30.0
 
@@ -85,8 +85,8 @@ def garment_scene(garment_type: str = "tshirt", clip: str = "deepmimic_walk", fr
     1 + lead_in + frames frames in all.
     """
     from cha_core.avatar.model import MeshData
-    from cha_core.body.body_avatar import make_body_avatar
-    from cha_core.body.motion.library import load_clip
+    from cha_core.avatar.body_avatar import make_body_avatar
+    from cha_core.motion.library import load_clip
     from cha_core.drive.poser import AvatarPoser
     from cha_core.garments import GarmentBody, make_garment, transfer_skin_weights
     from cha_core.garments import geometry

@@ -43,9 +43,9 @@ from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 from cha_core.avatar.model import Avatar, GarmentData, MeshData
-from cha_core.cloth.edge_collapse import EdgeCollapseConfig, check_mesh, collapse_edges
+from cha_core.recovery.edge_collapse import EdgeCollapseConfig, check_mesh, collapse_edges
 from cha_core.garments.geometry import SurfaceQuery, collapse_short_edges, edges_with_counts, vertex_normals
-from cha_core.garments.materials import Material, resolve_material
+from cha_core.avatar.materials import Material, resolve_material
 from cha_core.garments.templates import GarmentBody, push_out_of_body, reskin_garment
 from cha_core.physics.bending import bending_energy
 from cha_core.physics.collision import (DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS,

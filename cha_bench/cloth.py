@@ -1,8 +1,8 @@
 """`cha bench cloth`: the cloth stage's benchmarks, in two parts.
 
-- `--part segmentation` (cha_core.cloth.bench_segmentation): Table V analogue, mIoU / mAcc of the
+- `--part segmentation` (cha_bench.separation): Table V analogue, mIoU / mAcc of the
   garment labels for 1, 3, 5 keyframes and the time each takes;
-- `--part recovery` (cha_core.cloth.bench_recovery): static recovery (wrinkle energy, distance
+- `--part recovery` (cha_bench.recovery): static recovery (wrinkle energy, distance
   to the rest template, time) and C = L × K edge collapse vs quadric decimation;
 - `--part all` (default): both, one after the other.
 
@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-PARTS = {"segmentation": "cha_core.cloth.bench_segmentation", "recovery": "cha_core.cloth.bench_recovery"}
+PARTS = {"segmentation": "cha_bench.separation", "recovery": "cha_bench.recovery"}
 
 
 def main(argv: list[str] | None = None) -> int:

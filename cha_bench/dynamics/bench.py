@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cha_core.dynamics.baselines import (PoseMLPBaseline, PoseMLPConfig, SkinnedMotion, skinned_motion,
-                                         start_on_topology, train_graph_model)
+from cha_bench.dynamics.baselines import (PoseMLPBaseline, PoseMLPConfig, SkinnedMotion, skinned_motion,
+                                          start_on_topology, train_graph_model)
 from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig
 from cha_core.dynamics.global_opt import GlobalOptConfig, GlobalOptimizer
 from cha_core.dynamics.inference import ClothDynamics, Projection
@@ -47,7 +47,7 @@ from cha_core.dynamics.train import TrainConfig
 from cha_core.garments import GarmentSize
 from cha_core.metrics import signed_distances
 from cha_core.physics import ClothSolver, ClothState, ClothTopology, SolverConfig
-from cha_core.physics_crosscheck.sweep import ClothScene, SweepRow, describe, resample_garment, score
+from cha_bench.physics.sweep import ClothScene, SweepRow, describe, resample_garment, score
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "dynamics.pt"
 PREFERRED_CLIPS = ("deepmimic_dance_b", "cmu_131_01", "deepmimic_spin", "deepmimic_punch", "deepmimic_spinkick",
@@ -205,7 +205,7 @@ def outfit_case(label: str, avatar, clip_name: str, frames: int, vertex_budget: 
     """Resample the avatar's garments, retarget the clip and skin everything through `frames` + 1 frames."""
     from copy import copy
 
-    from cha_core.body.motion.library import load_clip
+    from cha_core.motion.library import load_clip
     from cha_core.data.subjects import tpose_joints
     from cha_core.drive.poser import AvatarPoser
     from cha_core.dynamics.sequences import clear_of_body
@@ -241,7 +241,7 @@ def outfit_case(label: str, avatar, clip_name: str, frames: int, vertex_budget: 
 def custom_avatar(anny, label: str, garment_type: str, phenotype: dict | None = None,
                   size: GarmentSize | None = None, material=None):
     """A body (phenotype, default mean) wearing one garment of the given size and material."""
-    from cha_core.body.body_avatar import make_body_avatar
+    from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.garments import GarmentBody, make_garment
 
     avatar = make_body_avatar(phenotype, label, anny)
@@ -385,7 +385,7 @@ def newton_rollout(outfit: OutfitCase, garment_types: list[str], frames: int | N
     timing), started with the case's initial velocity; ms summed over the garments."""
     import warp as wp
 
-    from cha_core.physics_crosscheck.newton_reference import NewtonConfig, NewtonReference
+    from cha_bench.physics.newton_reference import NewtonConfig, NewtonReference
 
     positions, ms = {}, 0.0
     for name in garment_types:
@@ -545,7 +545,7 @@ class DynamicsBench:
     def __init__(self, checkpoint: dict, config: BenchConfig, cache: Cache, newton: bool, progress: bool = True,
                  log=print, garment_threads: int = 1):
         from cha_core.body.anny_backend import AnnyBody
-        from cha_core.body.motion.library import list_clips
+        from cha_core.motion.library import list_clips
 
         config.validate()
         self.checkpoint, self.config, self.cache, self.newton, self.progress, self.log = (
@@ -608,7 +608,7 @@ class DynamicsBench:
         return self.cache.model("graph", key, train)
 
     def snug(self, outfit: OutfitCase, garment_type: str) -> PoseMLPBaseline:
-        from cha_core.body.motion.library import load_clip
+        from cha_core.motion.library import load_clip
         from cha_core.data.subjects import tpose_joints
 
         case, config = outfit.garment(garment_type), self.config
