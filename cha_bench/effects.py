@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from cha_core.avatar.model import Avatar, GarmentData, MeshData
+from cha_core.config import config_from_yaml
 from cha_core.effects.analysis import analyze_garments
 from cha_core.effects.cheap import project_out_of_body
 from cha_core.effects.config import EffectsConfig
@@ -266,19 +267,20 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=8, help="simulated frames per scene (default 8)")
     parser.add_argument("--edge", type=float, default=0.06, help="garment edge length, m (default 0.06)")
-    parser.add_argument("--config", type=Path, default=Path(__file__).resolve().parents[2] / "config" / "effects.yaml")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML of EffectsConfig overrides (default: the EffectsConfig defaults)")
     parser.add_argument("--out", type=Path, default=Path("out/bench/effects.png"))
     args = parser.parse_args(argv)
     if args.frames < 2:
         parser.error("--frames must be >= 2")
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
     import torch
     from tqdm import tqdm
 
     from cha_core.physics import SolverConfig
 
     torch.set_num_threads(min(2, os.cpu_count() or 1))
-    auto = EffectsConfig.from_yaml(args.config)
+    auto = config_from_yaml(EffectsConfig, args.config, "effects") if args.config else EffectsConfig()
     if any(value is not None for value in auto.force.values()):
         parser.error(f"{args.config} forces effects; the benchmark needs the planner's own decisions")
     solver_config = SolverConfig(tolerance=0.1, max_iterations=60)

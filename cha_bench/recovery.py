@@ -49,7 +49,7 @@ from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges
 from cha_core.recovery.rest_state import RecoveryConfig, RecoveryResult, recover_rest_state
 from cha_core.garments.geometry import largest_component, smooth_field, triangle_quality, vertex_normals
 
-SAMBA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "vlasic_samba"
+SAMBA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "vlasic_samba"
 UP = np.array([0.0, 1.0, 0.0])
 HANGING_TYPES = ("skirt", "dress")
 """make_garment's lofted skirts keep their ease at the waist, so nothing on the body holds them up
@@ -276,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip", nargs="*", default=[], choices=["synthetic", "samba", "decimation"])
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
     config = RecoveryConfig()
 
     if "synthetic" not in args.skip:

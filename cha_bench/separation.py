@@ -30,8 +30,9 @@ from scipy.spatial.transform import Rotation
 
 from cha_core.separation.classify import (ClassifyConfig, KeyframeView, label_vertices, one_hot_probabilities,
                                           pose_into_keyframes, vertex_class_scores)
-from cha_core.separation.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, Segmenter, confusion_matrix, projected_box,
-                                              segmentation_scores)
+from cha_core.metrics.segmentation import confusion_matrix, segmentation_scores
+from cha_core.separation.seg_model import CLASS_COUNT
+from cha_core.separation.segmentation import DEFAULT_WEIGHTS, Segmenter, projected_box
 from cha_core.data.frames import orbit_cameras, sample_poses
 from cha_core.data.sets import item_seed
 from cha_core.data.subjects import make_subject
@@ -223,7 +224,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
     import torch
 
     torch.set_num_threads(max(1, args.threads))

@@ -10,11 +10,12 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("cha_ros.demo", "replay bags/demo through the graph: out/demo.rrd, session bag, latency table"),
     "launch": ("cha_ros.launcher", "start a node graph from a graph YAML (own launcher)"),
+    "params": ("cha_ros.params_cli", "a node's parameters with defaults and descriptions: cha params dynamics"),
     "play": ("cha_ros.bag_player", "replay a bag at its recorded timing (publishes /clock)"),
     "record": ("cha_ros.recorder", "record topics into a rosbag2 MCAP directory"),
     "data": ("cha_ros.data_cli", "generate data: cha data {demo,recon,seg,dynamics,preview}"),
     "train": ("cha_ros.train_cli", "train a network: cha train {dynamics}"),
-    "motion": ("cha_core.motion.library", "motion clips: cha motion {list,errors}"),
+    "motion": ("cha_ros.motion_cli", "motion clips: cha motion {list,errors}"),
     "edit": ("cha_ros.edit_cli", "clothing editing: cha edit {list,swap,resize,material}"),
     "bench": ("cha_bench.cli", "benchmarks: cha bench {latency,render,hps,...}"),
 }

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="serve the rerun web viewer on 127.0.0.1:9090 and keep running until Ctrl-C")
     parser.add_argument("--timeout", type=float, default=600.0, help="stop the graph after this many seconds")
     parser.add_argument("--solver", choices=SOLVERS, help="garment solver of the dynamics node "
-                        "(default: config/dynamics.yaml's, network+global)")
+                        "(default: AnimatorConfig's, network+global)")
     parser.add_argument("--saved-avatar", action="store_true",
                         help="animate bags/demo_avatar.npz instead of building the avatar from the bag")
     parser.add_argument("--checkpoint", help="dynamics network checkpoint (default: the shipped one)")

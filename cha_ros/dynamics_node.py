@@ -14,54 +14,30 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import fields
+from dataclasses import replace
 from pathlib import Path
 
 from rclpy.node import Node
 from visualization_msgs.msg import Marker
 
-from cha_core.dynamics.global_opt import GlobalOptConfig
-from cha_core.dynamics.runtime import DEFAULT_CHECKPOINT, SOLVERS, GarmentAnimator, animator_config_from_parameters
+from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator
 from cha_ros.conversions import avatar_frame_to_msg, avatar_from_msg, body_params_from_msg, get_message, stamp_to_ns
 from cha_ros.marker import AvatarMarkerBuilder
-from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, declare_torch_threads, guarded, run_node
+from cha_ros.node_tools import (LATCHED, NEWEST_ONLY, REPO, Diagnostics, declare, declare_config, declare_torch_threads,
+                               guarded, repo_path, run_node)
 
-REPO = Path(__file__).resolve().parent.parent
 NO_AVATAR_WARN_PERIOD_S = 2.0
 BEHIND_WARN_PERIOD_S = 5.0
 READY_MESSAGE = "ready: waiting for `avatar` and `body_params`"
 
 
-def _repo_path(path: str) -> str:
-    return str(path if Path(path).is_absolute() else REPO / path)
-
-
 class DynamicsNode(Node):
     def __init__(self, **node_options):
         super().__init__("dynamics", **node_options)
-        settings = {
-            "solver": declare(self, "solver", "network+global", f"garment solver, one of {SOLVERS}"),
-            "checkpoint": _repo_path(declare(self, "checkpoint", str(DEFAULT_CHECKPOINT.relative_to(REPO)),
-                                             "dynamics network checkpoint (network solvers), relative to the repo")),
-            "frame_time_s": declare(self, "frame_time_s", 1.0 / 30.0, "nominal frame time the garments step with, s"),
-            "up": declare(self, "up", [0.0, -1.0, 0.0],
-                          "world up direction in the body_params frame (camera optical frame: y down)"),
-            "catch_up_after": declare(self, "catch_up_after", 1.5,
-                                      "stamp gaps beyond this many frame times are bridged by skinning"),
-            "restart_after_s": declare(self, "restart_after_s", 1.0,
-                                       "larger stamp gaps (or stamps going back) restart the garments, s"),
-            "max_deviation_m": declare(self, "max_deviation_m", 0.5,
-                                       "a garment straying this far from its skinned pose restarts, m"),
-            "effects_file": _repo_path(declare(self, "effects_file", "config/effects.yaml",
-                                               "effects planner settings (EffectsConfig YAML), relative to the repo")),
-            "garment_threads": declare(self, "garment_threads", 1,
-                                       "simulated garments the network steps at once, each on its own thread"),
-        }
-        defaults = GlobalOptConfig()
-        for item in fields(GlobalOptConfig):
-            settings[f"global_opt.{item.name}"] = declare(
-                self, f"global_opt.{item.name}", getattr(defaults, item.name),
-                f"GlobalOptConfig.{item.name} of the network+global solver (cha_core.dynamics.global_opt)")
+        config = declare_config(self, AnimatorConfig, skip=("checkpoint",))
+        checkpoint = repo_path(declare(self, "checkpoint", str(Path(config.checkpoint).relative_to(REPO)),
+                                       "dynamics network checkpoint (network solvers), relative to the repo"))
+        config = replace(config, checkpoint=checkpoint)
         self.marker_rate_hz = declare(self, "marker_rate_hz", 5.0,
                                       "rate of the avatar_marker preview, Hz (0 = no marker)")
         self.marker_max_triangles = declare(self, "marker_max_triangles", 6000,
@@ -70,7 +46,6 @@ class DynamicsNode(Node):
                                         "frame_id of the output when body_params carry none")
         declare_torch_threads(self)
         self.diagnostics = Diagnostics(self)
-        config = animator_config_from_parameters(settings)
         try:
             self.animator = GarmentAnimator(config)
         except FileNotFoundError as error:

@@ -22,8 +22,8 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from cha_core.hps import BodyEstimate, ReplayStore
 from cha_ros.conversions import body_params_from_msg, body_params_to_msg, image_to_array, stamp_to_ns
-from cha_ros.node_tools import (NEWEST_ONLY, RELIABLE_QUEUE, SENSOR_STREAM, Diagnostics, declare, guarded,
-                                run_node)
+from cha_ros.node_tools import (NEWEST_ONLY, RELIABLE_QUEUE, SENSOR_STREAM, Diagnostics, declare, declare_config,
+                               guarded, run_node)
 
 BACKENDS = ("replay", "mediapipe")
 CAMERA_QOS = {"reliable": NEWEST_ONLY, "best_effort": SENSOR_STREAM}
@@ -99,18 +99,7 @@ class HpsNode(Node):
     def _mediapipe_config(self):
         from cha_core.hps.mediapipe_backend import HpsConfig
 
-        return HpsConfig(
-            model=declare(self, "mediapipe_model", "full", "MediaPipe pose model: lite, full or heavy"),
-            static_image_mode=declare(self, "static_image_mode", False,
-                                      "detect in every frame instead of tracking between frames"),
-            min_detection_confidence=declare(self, "min_detection_confidence", 0.5,
-                                             "MediaPipe person detection threshold, [0, 1]"),
-            keyframe_interval=declare(self, "keyframe_interval", 30,
-                                      "a full body fit every this many frames (warm-started between)"),
-            refit_rms_mm=declare(self, "refit_rms_mm", 60.0,
-                                 "a warm fit with a larger landmark residual (mm) is redone in full"),
-            assumed_vertical_fov_deg=declare(self, "assumed_vertical_fov_deg", 50.0,
-                                             "vertical field of view assumed without camera_info, degrees"))
+        return declare_config(self, HpsConfig, prefix="mediapipe.")
 
     def _init_mediapipe(self, config) -> None:
         from cha_core.hps.mediapipe_backend import MediaPipeHps

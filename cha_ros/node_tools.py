@@ -7,7 +7,8 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Any, Callable
+from pathlib import Path
+from typing import Any, Callable, TypeVar
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -16,6 +17,11 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from cha_core.config import config_from_dict, flat_settings
+
+REPO = Path(__file__).resolve().parent.parent
+T = TypeVar("T")
 
 NEWEST_ONLY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
@@ -41,6 +47,22 @@ RELIABLE_QUEUE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 def declare(node: Node, name: str, default, description: str):
     """Declare a parameter with a description and return its value."""
     return node.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+
+def declare_config(node: Node, config_type: type[T], prefix: str = "", skip: tuple[str, ...] = ()) -> T:
+    """Declare every setting of a stage config (cha_core.config.flat_settings: dotted names,
+    the dataclass defaults and descriptions) as a parameter `prefix + name`, and return the
+    config built from the parameter values (parameter files only override the defaults).
+    Settings named in `skip` stay at their defaults (the node sets them itself)."""
+    values = {item.name: declare(node, prefix + item.name, item.default, item.description)
+              for item in flat_settings(config_type) if item.name not in skip}
+    return config_from_dict(config_type, values)
+
+
+def repo_path(path: str | Path) -> str:
+    """A path given relative to the repository (parameter files name repo files so) made absolute;
+    absolute paths and "" pass unchanged."""
+    return str(path) if not path or Path(path).is_absolute() else str(REPO / path)
 
 
 def declare_torch_threads(node: Node, default: int = 1) -> int:

@@ -24,7 +24,8 @@ from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, Reconstructor, ma
 from cha_core.recon.surface import ExtractionConfig
 from cha_core.render import Renderer
 from cha_ros.conversions import KeyframeInputs, keyframe_inputs_from_msg, mesh_to_msg
-from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, declare_torch_threads, guarded, run_node
+from cha_ros.node_tools import (LATCHED, Diagnostics, LatestWorker, declare, declare_config, declare_torch_threads,
+                               guarded, run_node)
 
 def shipped_implicit_path(fusion: str) -> Path:
     return WEIGHTS_DIR / ("implicit.pt" if fusion == "attention" else f"implicit_{fusion}.pt")
@@ -42,11 +43,7 @@ class ReconstructorNode(Node):
                                  "cha_core/recon/weights/normal_net.pt")
         implicit_weights = declare(self, "implicit_weights", "",
                                    "ImplicitReconstructor weights; empty: the shipped file for `fusion`")
-        extraction = ExtractionConfig(
-            resolution=declare(self, "resolution", 128, "finest marching-cubes grid, cells per axis "
-                               "(coarse * 2^k; lower = faster, coarser)"),
-            coarse=declare(self, "coarse_resolution", 32,
-                           "first grid of the coarse-to-fine evaluation, cells per axis"))
+        extraction = declare_config(self, ExtractionConfig, prefix="extraction.")
         self.max_frames = declare(self, "max_frames", 0, "keyframes used (evenly spread over the set); 0 = all")
         self.image_size = declare(self, "image_size", 128, "working resolution of the networks, px "
                                   "(the shipped weights were trained at 128)")

@@ -16,26 +16,16 @@ from cha_msgs.msg import AvatarModel
 from rclpy.node import Node
 
 from cha_core.avatar import Avatar
-from cha_core.recovery.rest_state import AvatarRecoveryConfig, RecoveryConfig, recover_avatar
+from cha_core.recovery.rest_state import AvatarRecoveryConfig, recover_avatar
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg
-from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, declare_torch_threads, guarded, run_node
+from cha_ros.node_tools import (LATCHED, Diagnostics, LatestWorker, declare, declare_config, declare_torch_threads,
+                               guarded, run_node)
 
 
 class RecoveryNode(Node):
     def __init__(self, **node_options):
         super().__init__("recovery", **node_options)
-        self.config = AvatarRecoveryConfig(
-            recovery=RecoveryConfig(
-                bending_scale=declare(self, "bending_scale", 1.0, "multiplier on the material's bending stiffness"),
-                membrane_scale=declare(self, "membrane_scale", 1.0, "multiplier on the material's Lamé parameters "
-                                       "(keeps the reconstructed size; 0 = Eq. 9's terms only)"),
-                smoothness_weight=declare(self, "smoothness_weight", 1e-6, "weight of Eq. 13's normal smoothness, J"),
-                max_iterations=declare(self, "max_iterations", 30, "projected-Newton iterations per garment"),
-                tolerance=declare(self, "tolerance", 0.05, "residual acceleration that counts as static, m/s²")),
-            target_vertex_count=declare(self, "target_vertex_count", 3000,
-                                        "garments with more vertices are edge-collapsed to this many (0 = keep)"),
-            remesh_first=declare(self, "remesh_first", True,
-                                 "collapse before the recovery (faster) instead of after it (the paper's order)"))
+        self.config = declare_config(self, AvatarRecoveryConfig, skip=("recovery.material",))
         self.config.validate()
         declare_torch_threads(self)
         self.frame_id = declare(self, "frame_id", "canonical", "frame_id of the published AvatarModel")

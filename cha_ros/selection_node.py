@@ -19,7 +19,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from cha_core.selection import FRAME_CONVENTIONS, KeyframeSelector, SelectorConfig, yaw_from_global_orient
 from cha_ros.conversions import body_params_from_msg, image_to_array, ns_to_stamp, stamp_to_ns
 from cha_ros.hps_node import camera_qos
-from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, guarded, run_node
+from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, declare_config, guarded, run_node
 
 
 class StampBuffer:
@@ -53,15 +53,7 @@ def validate_camera_info(msg: CameraInfo) -> None:
 class FrameSelectorNode(Node):
     def __init__(self, **node_options):
         super().__init__("frame_selector", **node_options)
-        self.selector = KeyframeSelector(SelectorConfig(
-            num_keyframes=declare(self, "num_keyframes", 5, "frames to select (N)"),
-            min_confidence=declare(self, "min_confidence", 0.5, "frames below this confidence are ignored"),
-            dedupe_tolerance_deg=declare(self, "dedupe_tolerance_deg", 4.0,
-                                         "frames closer in yaw than this keep only the best one, deg"),
-            coverage_tolerance_deg=declare(self, "coverage_tolerance_deg", 10.0,
-                                           "ready when the largest yaw gap <= 360/N + this, deg"),
-            max_frames=declare(self, "max_frames", 900, "ready after this many paired frames anyway"),
-        ))
+        self.selector = KeyframeSelector(declare_config(self, SelectorConfig))
         self.yaw_frame = declare(self, "yaw_frame", "camera",
                                  "frame of global_orient: camera (optical, y down) or world (y up)")
         if self.yaw_frame not in FRAME_CONVENTIONS:

@@ -24,13 +24,12 @@ from rclpy.node import Node
 from cha_core.avatar import MeshData
 from cha_core.avatar.model import load_avatar
 from cha_core.avatar.body_avatar import make_body_avatar
-from cha_core.separation.classify import ClassifyConfig
-from cha_core.separation.inner_body import InnerBodyConfig
 from cha_core.separation.segmentation import DEFAULT_WEIGHTS, Segmenter
 from cha_core.separation.separate import SeparationConfig, keyframes_from_arrays, separate_clothing
 from cha_core.render import SEMANTIC_CLASSES, Renderer
 from cha_ros.conversions import KeyframeInputs, avatar_to_msg, keyframe_inputs_from_msg, mesh_from_msg, mesh_to_msg, stamp_to_ns
-from cha_ros.node_tools import LATCHED, Diagnostics, LatestWorker, declare, declare_torch_threads, guarded, run_node
+from cha_ros.node_tools import (LATCHED, Diagnostics, LatestWorker, declare, declare_config, declare_torch_threads,
+                               guarded, run_node)
 
 
 class SegmenterNode(Node):
@@ -42,19 +41,7 @@ class SegmenterNode(Node):
                               "reconstructed around (its garments are ignored); empty: the mean body")
         self.avatar_id_prefix = declare(self, "avatar_id_prefix", "reconstructed",
                                         "id of each separated avatar: <prefix>-<n>")
-        self.config = SeparationConfig(
-            classify=ClassifyConfig(
-                angle_power=declare(self, "angle_power", 1.0, "p of the view weight |cos θ|^p in Eq. 8"),
-                min_cosine=declare(self, "min_cosine", 0.05, "views with |cos θ| below this give no evidence"),
-                smoothing_iterations=declare(self, "smoothing_iterations", 2, "rounds of 1-ring majority vote"),
-                min_region_vertices=declare(self, "min_region_vertices", 40,
-                                            "same-label islands smaller than this merge into their surroundings"),
-                exclusive_outfit=declare(self, "exclusive_outfit", True,
-                                         "a dress and separates exclude each other: the outfit fewer vertices "
-                                         "vote for loses its classes")),
-            inner_body=InnerBodyConfig(poisson_depth=declare(self, "poisson_depth", 8,
-                                                             "octree depth of the inner body's Poisson surface")),
-            min_component_faces=declare(self, "min_component_faces", 20, "garment pieces with fewer faces are dropped"))
+        self.config = declare_config(self, SeparationConfig)
         self.config.validate()
         self.keyframe_sets_kept = declare(self, "keyframe_sets_kept", 4,
                                           "recent keyframe sets kept to pair with a late canonical mesh")

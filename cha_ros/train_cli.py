@@ -5,9 +5,9 @@ from __future__ import annotations
 from cha_ros.cli import dispatch
 
 TRAINERS: dict[str, tuple[str, str]] = {
-    "dynamics": ("cha_core.dynamics.train", "dual-layer KNN graph cloth network, physics self-supervision"),
-    "recon": ("cha_core.recon.train", "normal network + multi-frame implicit SDF of the canonical avatar"),
-    "seg": ("cha_core.separation.segmentation", "2D clothing segmentation U-Net on the seg set's renders"),
+    "dynamics": ("cha_ros.train_dynamics_cli", "dual-layer KNN graph cloth network, physics self-supervision"),
+    "recon": ("cha_ros.train_recon_cli", "normal network + multi-frame implicit SDF of the canonical avatar"),
+    "seg": ("cha_ros.train_seg_cli", "2D clothing segmentation U-Net on the seg set's renders"),
 }
 
 

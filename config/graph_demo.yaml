@@ -33,52 +33,43 @@ nodes:
   - name: hps
     module: cha_ros.hps_node
     when: bag
-    params_files: [hps.yaml]
     params:
       backend: replay
 
   - name: hps
     module: cha_ros.hps_node
     when: camera
-    params_files: [hps.yaml]
     params:
       backend: mediapipe
 
   - name: frame_selector
     module: cha_ros.selection_node
-    params_files: [frame_selector.yaml]
 
   # The person's body model fit (its shape; the file's garments are not used).
   - name: reconstructor
     module: cha_ros.recon_node
-    params_files: [reconstructor.yaml]
     params:
       body_avatar: bags/demo_avatar.npz
 
   - name: segmenter
     module: cha_ros.separation_node
-    params_files: [segmenter.yaml]
     params:
       body_avatar: bags/demo_avatar.npz
 
   - name: recovery
     module: cha_ros.recovery_node
-    params_files: [recovery.yaml]
 
   # Saves every new avatar (and applies /avatar_edit commands to it).
   - name: avatar_store
     module: cha_ros.avatar_store
-    params_files: [avatar_store.yaml]
     params:
       save_dir: out/avatars
 
   - name: dynamics
     module: cha_ros.dynamics_node
-    params_files: [dynamics.yaml]
 
   - name: rerun_bridge
     module: cha_ros.rerun_bridge
-    params_files: [rerun_bridge.yaml]
     params:
       output: out/demo.rrd
 

@@ -23,7 +23,6 @@ nodes:
 
   - name: avatar_store
     module: cha_ros.avatar_store
-    params_files: [avatar_store.yaml]
     params:
       load: bags/demo_avatar.npz
 
@@ -31,29 +30,24 @@ nodes:
   - name: hps
     module: cha_ros.hps_node
     when: bag
-    params_files: [hps.yaml]
     params:
       backend: replay
 
   - name: hps
     module: cha_ros.hps_node
     when: camera
-    params_files: [hps.yaml]
     params:
       backend: mediapipe
 
   - name: frame_selector
     module: cha_ros.selection_node
-    params_files: [frame_selector.yaml]
 
-  # Garments by the dynamics network + global optimisation (config/dynamics.yaml: solver, checkpoint).
+  # Garments by the dynamics network + global optimisation (AnimatorConfig's defaults: `cha params dynamics`).
   - name: dynamics
     module: cha_ros.dynamics_node
-    params_files: [dynamics.yaml]
 
   - name: rerun_bridge
     module: cha_ros.rerun_bridge
-    params_files: [rerun_bridge.yaml]
     params:
       output: out/demo.rrd
 

@@ -76,7 +76,7 @@ fi
 # 4. Body model cache (anny builds its compact model data once, about 2 minutes).
 if ! compgen -G "$ANNY_CACHE_DIR/v*/build_compact_model_data_*.safetensors" >/dev/null; then
   step "building the anny body-model cache in .cache/anny (one time, about 2 minutes)"
-  "$VENV/bin/python" -m cha_core.body.anny_backend --build-cache
+  "$VENV/bin/python" -c "from cha_core.body.anny_backend import build_cache; build_cache()"
 fi
 
 # 5. Tool settings: no usage analytics from rerun.

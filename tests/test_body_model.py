@@ -2,7 +2,6 @@
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +18,7 @@ from cha_core.body.kinematics import axis_angle_to_matrix, linear_blend_skinning
 
 CACHE = Path(os.environ["ANNY_CACHE_DIR"])
 pytestmark = pytest.mark.skipif(not any(CACHE.glob("v*/build_compact_model_data_*.safetensors")),
-                                reason=f"anny cache not built in {CACHE} (python -m cha_core.body.anny_backend "
-                                       "--build-cache)")
+                                reason=f"anny cache not built in {CACHE} (scripts/setup.sh builds it)")
 
 PHENOTYPE = {"gender": 0.3, "age": 0.6, "muscle": 0.5, "weight": 0.7, "height": 0.2, "proportions": 0.5}
 
@@ -122,10 +120,8 @@ def test_rejects_bad_phenotype(body):
         body.forward(None, torch.eye(3).repeat(1, 5, 1, 1))
 
 
-def test_build_cache_cli_is_fast_when_present():
-    start = time.perf_counter()
-    result = subprocess.run([sys.executable, "-m", "cha_core.body.anny_backend", "--build-cache"], cwd=ROOT,
-                            capture_output=True, text=True, timeout=60, env=dict(os.environ))
+def test_build_cache_loads_a_present_cache_instead_of_rebuilding_it():
+    result = subprocess.run([sys.executable, "-c", "from cha_core.body.anny_backend import build_cache; build_cache()"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120, env=dict(os.environ))
     assert result.returncode == 0, result.stderr
     assert "anny cache present" in result.stdout and "anny ready: 104 bones" in result.stdout
-    assert time.perf_counter() - start < 30

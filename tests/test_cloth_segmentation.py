@@ -7,10 +7,13 @@ import torch
 
 os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
-from cha_core.separation.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, AugmentConfig, Segmenter,
-                                              SegmentationNet, SegmentationNetConfig, SegTrainConfig, SegTrainer,
-                                              augment_batch, class_weights, confusion_matrix, load_seg_images,
-                                              main, segmentation_scores, split_by_subject)
+from cha_core.metrics.segmentation import confusion_matrix, segmentation_scores
+from cha_core.separation.seg_augment import AugmentConfig, augment_batch
+from cha_core.separation.seg_dataset import load_seg_images, split_by_subject
+from cha_core.separation.seg_model import CLASS_COUNT, SegmentationNet, SegmentationNetConfig
+from cha_core.separation.seg_train import SegTrainConfig, SegTrainer, class_weights
+from cha_core.separation.segmentation import DEFAULT_WEIGHTS, Segmenter
+from cha_ros.train_seg_cli import main
 from cha_core.data.sets import FrameSetConfig, generate_frame_set
 
 

@@ -162,7 +162,7 @@ def test_dynamics_set_with_plugged_simulator(tmp_path, anny):
 
 
 def test_cli_dynamics_without_simulator_and_preview(tmp_path, recon_dir, capsys):
-    from cha_core.data.cli import main
+    from cha_ros.data_cli import main
 
     assert main(["dynamics", "--sequences", "1", "--frames", "3", "--seed", "1", "--out", str(tmp_path)]) == 0
     table = capsys.readouterr().out

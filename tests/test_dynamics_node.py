@@ -261,8 +261,7 @@ class NodeProcess:
     def __init__(self, env, *parameters: str):
         self.ready_at: float | None = None
         self.process = subprocess.Popen(
-            [PYTHON, "-m", "cha_ros.dynamics_node", "--ros-args", "--params-file",
-             str(REPO / "config" / "dynamics.yaml"), *[item for p in parameters for item in ("-p", p)]],
+            [PYTHON, "-m", "cha_ros.dynamics_node", "--ros-args", *[item for p in parameters for item in ("-p", p)]],
             cwd=REPO, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.started_at = time.monotonic()
         threading.Thread(target=self._read, daemon=True).start()

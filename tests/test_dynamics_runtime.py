@@ -9,9 +9,9 @@ import torch
 from cha_core.avatar import load_avatar
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.drive.poser import AvatarPoser
+from cha_core.config import config_from_dict, flat_settings
 from cha_core.dynamics import ClothDynamics, ClothDynamicsNet, FeatureConfig, LevelConfig, ModelConfig
-from cha_core.dynamics.runtime import (AnimatorConfig, GarmentAnimator, animator_config_from_parameters,
-                                       load_dynamics, rotation_to_y_up)
+from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator, load_dynamics, rotation_to_y_up
 from cha_core.effects import EffectsConfig
 from cha_core.garments.geometry import SurfaceQuery
 from tests.conftest import REPO
@@ -48,6 +48,7 @@ def walk(index: int) -> SmplxParams:
 
 def animator(avatar, solver: str = "network+global", **settings) -> GarmentAnimator:
     needs_network = solver.startswith("network")
+    settings.setdefault("up", (0.0, 1.0, 0.0))  # walk() moves the body in a y-up frame
     result = GarmentAnimator(AnimatorConfig(solver=solver, **settings), tiny_dynamics() if needs_network else None)
     assert result.set_avatar(avatar)
     return result
@@ -175,17 +176,20 @@ def test_bad_inputs_are_rejected(avatar, tmp_path):
                               ({"restart_after_s": 0.02}, "restart_after_s")):
         with pytest.raises(ValueError, match=message):
             AnimatorConfig(**settings)
-    with pytest.raises(ValueError, match="unknown dynamics settings"):
-        animator_config_from_parameters({"solver": "skinning", "speed": 1.0})
+    with pytest.raises(ValueError, match="unknown AnimatorConfig settings"):
+        config_from_dict(AnimatorConfig, {"solver": "skinning", "speed": 1.0})
 
 
-def test_parameters_build_the_config():
-    config = animator_config_from_parameters({
-        "solver": "skinning", "up": [0.0, -1.0, 0.0], "frame_time_s": 0.05, "effects_file": str(REPO / "config/effects.yaml"),
-        "effects.force.separation": False, "global_opt.iterations": 5, "global_opt.spatial": False})
-    assert config.up == (0.0, -1.0, 0.0) and config.frame_time_s == 0.05
+def test_flat_parameters_build_the_config():
+    config = config_from_dict(AnimatorConfig, {
+        "solver": "skinning", "up": [0.0, 1.0, 0.0], "frame_time_s": 0.05, "effects.force.separation": "drop",
+        "global_opt.iterations": 5, "global_opt.spatial": False})
+    assert config.up == (0.0, 1.0, 0.0) and config.frame_time_s == 0.05
     assert config.global_opt.iterations == 5 and not config.global_opt.spatial and config.global_opt.temporal
     assert config.effects.forced("separation") is False and config.effects.tight_fit_m == 0.02
+    names = {item.name for item in flat_settings(AnimatorConfig)}
+    assert {"solver", "up", "effects.force.separation", "global_opt.iterations"} <= names
+    assert not any(name.startswith("reference.") for name in names)
 
 
 def test_input_frame_with_y_down_simulates_with_gravity_down():

@@ -1,16 +1,16 @@
 """Scene effects planner: each rule on hand-made scenes (sphere body, spherical garment shells),
 forced overrides, reasons, the cheap paths and the planned stepper."""
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import trimesh
 
+from cha_bench.effects import Run, Scene, layer_violation_percent
 from cha_core.avatar.model import GarmentData, MeshData
+from cha_core.config import config_from_dict, config_from_yaml, flat_settings
 from cha_core.effects import (EFFECTS, BodyMotion, EffectsConfig, LayerGap, PlannedStepper, analyze_garments,
                               body_motion, layer_gap, plan_frame, project_out_of_body, view_fraction)
-from cha_bench.effects import Run, Scene, layer_violation_percent
 from cha_core.garments.geometry import SurfaceQuery, compact
 from cha_core.physics import SolverConfig
 from cha_core.physics.scenes import sphere_body
@@ -18,7 +18,6 @@ from cha_core.render import orbit_camera
 
 RADIUS = 0.15
 BODY = sphere_body(RADIUS, subdivisions=3)
-CONFIG_FILE = Path(__file__).resolve().parents[1] / "config" / "effects.yaml"
 
 
 @pytest.fixture(autouse=True)
@@ -192,21 +191,31 @@ def test_effects_strings_carry_every_decision():
     assert "simulate" in tshirt and "(100 it, tol 0.01 m/s²)" in tshirt and "no overlap with pants" in tshirt
 
 
-def test_config_file_loads_and_bad_settings_are_rejected():
-    config = EffectsConfig.from_yaml(CONFIG_FILE)
+def test_settings_load_from_yaml_and_flat_keys_and_bad_settings_are_rejected(tmp_path):
+    config = EffectsConfig()
     assert config.tight_fit_m == 0.02 and set(config.force) == set(EFFECTS)
     assert all(value is None for value in config.force.values())
-    flat = EffectsConfig.from_dict({"still_speed_mps": 0.02, "force.inertia": True, "force.separation": "auto"})
+    overrides = tmp_path / "effects.yaml"
+    overrides.write_text("effects:\n  tight_fit_m: 0.01\n  force:\n    separation: false\n")
+    loaded = config_from_yaml(EffectsConfig, overrides, "effects")
+    assert loaded.tight_fit_m == 0.01 and loaded.forced("separation") is False and loaded.forced("inertia") is None
+    flat = config_from_dict(EffectsConfig, {"still_speed_mps": 0.02, "force.inertia": "keep",
+                                            "force.separation": "auto", "force.cloth_dynamics": "drop"})
     assert flat.still_speed_mps == 0.02 and flat.forced("inertia") is True and flat.forced("separation") is None
-    with pytest.raises(ValueError, match="unknown effects settings"):
-        EffectsConfig.from_dict({"tight_fit": 0.01})
+    assert flat.forced("cloth_dynamics") is False
+    settings = {item.name: item.default for item in flat_settings(EffectsConfig)}
+    assert settings["force.inertia"] == "auto" and settings["revalidate_frames"] == 4
+    with pytest.raises(ValueError, match="unknown EffectsConfig settings"):
+        config_from_dict(EffectsConfig, {"tight_fit": 0.01})
+    with pytest.raises(ValueError, match="must be one of"):
+        config_from_dict(EffectsConfig, {"force.inertia": "maybe"})
     with pytest.raises(ValueError, match="unknown effects in force"):
-        EffectsConfig.from_dict({"force": {"wind": True}})
+        config_from_dict(EffectsConfig, {"force": {"wind": True}})
     with pytest.raises(ValueError, match="still_speed_mps"):
         EffectsConfig(still_speed_mps=-1.0)
-    with pytest.raises(ValueError, match="revalidate_frames must be an integer"):
-        EffectsConfig.from_dict({"revalidate_frames": 2.5})
-    assert EffectsConfig.from_dict({"revalidate_frames": 2.0}).revalidate_frames == 2
+    with pytest.raises(ValueError, match="must be an integer"):
+        config_from_dict(EffectsConfig, {"revalidate_frames": 2.5})
+    assert config_from_dict(EffectsConfig, {"revalidate_frames": 2.0}).revalidate_frames == 2
 
 
 def test_body_motion_speeds_and_acceleration():

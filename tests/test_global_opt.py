@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cha_core.config import config_from_dict
 from cha_core.dynamics.features import BodyFrame
 from cha_core.dynamics.global_opt import SWITCHES, GlobalOptConfig, GlobalOptimizer
 from cha_core.dynamics.global_terms import uniform_laplacian
@@ -199,14 +200,14 @@ def test_bad_inputs_are_rejected_with_clear_errors():
         GlobalOptConfig(iterations=1.5)
     with pytest.raises(ValueError, match="unknown terms"):
         GlobalOptConfig().without("gravity")
-    with pytest.raises(ValueError, match="unknown global_opt settings"):
-        GlobalOptConfig.from_dict({"weight": 1.0})
+    with pytest.raises(ValueError, match="unknown GlobalOptConfig settings"):
+        config_from_dict(GlobalOptConfig, {"weight": 1.0})
     with pytest.raises(ValueError, match="two different garments"):
         GlobalOptimizer(GlobalOptConfig(), {"sheet": (flat, faces)}, [("sheet", "sheet")])
     with pytest.raises(ValueError, match="cycle"):
         GlobalOptimizer(GlobalOptConfig(), {"a": (flat, faces), "b": (flat, faces)}, [("a", "b"), ("b", "a")])
-    assert GlobalOptConfig.from_dict({"iterations": 4, "spatial": False}) == GlobalOptConfig(iterations=4,
-                                                                                            spatial=False)
+    assert config_from_dict(GlobalOptConfig, {"iterations": 4, "spatial": False}) == GlobalOptConfig(iterations=4,
+                                                                                                    spatial=False)
 
 
 def test_degenerate_geometry_gives_finite_output():

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
 
 from cha_core.motion import library  # noqa: E402
+from cha_ros import motion_cli  # noqa: E402
 from cha_core.motion.bvh import CMU_JOINT_MAP, load_bvh  # noqa: E402
 from cha_core.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic  # noqa: E402
 from cha_core.motion.retarget import (  # noqa: E402
@@ -213,7 +214,7 @@ def test_library_lists_and_sorts_clips(capsys):
     assert sum(name.startswith("deepmimic_") for name in names) == 15
     if CMU_CLIP.is_file():
         assert "cmu_131_01" in names
-    assert library.main(["list"]) == 0
+    assert motion_cli.main(["list"]) == 0
     rows = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
     speeds = [float(row[3]) for row in rows]
     assert len(rows) == len(names) and speeds == sorted(speeds)

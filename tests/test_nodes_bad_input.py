@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -267,26 +266,3 @@ def test_frame_selector_republishes_on_improvement(rclpy_context):
 def camera_infos_empty(keyframe_set: KeyframeSet) -> bool:
     """No camera info was published: every entry is an empty CameraInfo."""
     return all(info.width == 0 and len(info.k) == 9 and info.k[8] == 0.0 for info in keyframe_set.camera_infos)
-
-
-@pytest.mark.parametrize("node_class, config", [(HpsNode, "hps.yaml"), (FrameSelectorNode, "frame_selector.yaml")])
-def test_config_file_sets_every_declared_parameter(ros_env, node_class, config):
-    import rclpy
-    import yaml
-    from rclpy.context import Context
-
-    path = Path(__file__).resolve().parent.parent / "config" / config
-    values = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
-    context = Context()
-    rclpy.init(context=context, args=["--ros-args", "--params-file", str(path), "-p", "pending_images:=7"])
-    try:
-        node = node_class(context=context)
-        declared = {name for name in node.list_parameters([], 0).names
-                    if name not in ("use_sim_time", "start_type_description_service")}
-        assert declared == set(values)
-        for name, value in values.items():
-            expected = 7 if name == "pending_images" else value
-            assert node.get_parameter(name).value == expected
-        node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)

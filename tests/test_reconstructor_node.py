@@ -87,7 +87,7 @@ def test_reconstructs_a_closed_mesh_around_the_clothed_body_and_drops_bad_sets(r
                                                                                demo_keyframes, one_torch_thread):
     probe = Probe(rclpy_context, executor)
     node = ReconstructorNode(context=rclpy_context, parameter_overrides=[
-        Parameter("resolution", value=128), Parameter("body_avatar", value=str(DEMO_AVATAR))])
+        Parameter("extraction.resolution", value=128), Parameter("body_avatar", value=str(DEMO_AVATAR))])
     executor.add_node(node)
     assert spin_until(executor, lambda: probe.keyframes.get_subscription_count() > 0, timeout=10.0)
 
@@ -128,7 +128,7 @@ def test_reconstructs_a_closed_mesh_around_the_clothed_body_and_drops_bad_sets(r
 def test_a_newer_set_during_a_run_runs_next_and_replaces_a_waiting_one(rclpy_context, executor, one_torch_thread):
     probe = Probe(rclpy_context, executor)
     node = ReconstructorNode(context=rclpy_context, parameter_overrides=[
-        Parameter("resolution", value=64), Parameter("coarse_resolution", value=16),
+        Parameter("extraction.resolution", value=64), Parameter("extraction.coarse", value=16),
         Parameter("body_avatar", value=str(DEMO_AVATAR))])
     executor.add_node(node)
     assert spin_until(executor, lambda: probe.keyframes.get_subscription_count() > 0, timeout=10.0)
@@ -147,32 +147,12 @@ def test_a_newer_set_during_a_run_runs_next_and_replaces_a_waiting_one(rclpy_con
     assert len(probe.meshes) == 2 and node.worker.pending is None
 
 
-def test_config_file_sets_every_declared_parameter(ros_env):
-    import rclpy
-    import yaml
-    from rclpy.context import Context
-
-    path = REPO / "config" / "reconstructor.yaml"
-    values = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
-    context = Context()
-    rclpy.init(context=context, args=["--ros-args", "--params-file", str(path), "-p", "resolution:=64"])
-    try:
-        node = ReconstructorNode(context=context)
-        declared = {name for name in node.list_parameters([], 0).names
-                    if name not in ("use_sim_time", "start_type_description_service")}
-        assert declared == set(values)
-        assert node.reconstructor.extraction.resolution == 64
-        assert node.reconstructor.implicit.config.fusion == "attention"
-        node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
-
 
 def test_bad_parameters_are_refused(rclpy_context):
     with pytest.raises(ValueError, match="fusion"):
         ReconstructorNode(context=rclpy_context, parameter_overrides=[Parameter("fusion", value="max")])
     with pytest.raises(ValueError, match="coarse"):
-        ReconstructorNode(context=rclpy_context, parameter_overrides=[Parameter("resolution", value=100)])
+        ReconstructorNode(context=rclpy_context, parameter_overrides=[Parameter("extraction.resolution", value=100)])
     with pytest.raises(ValueError, match="trained with attention fusion"):
         ReconstructorNode(context=rclpy_context, parameter_overrides=[
             Parameter("fusion", value="average"),

@@ -12,7 +12,6 @@ import time
 import numpy as np
 import pytest
 import trimesh
-import yaml
 
 os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
@@ -114,7 +113,7 @@ def test_segmenter_pairs_the_mesh_with_its_keyframes_and_drops_bad_meshes(rclpy_
     probe.listen("segmented_avatar", AvatarModel)
     probe.listen("labelled_mesh", TriangleMesh)
     node = SegmenterNode(context=rclpy_context, parameter_overrides=[
-        Parameter("body_avatar", value=str(DEMO_AVATAR)), Parameter("poisson_depth", value=7)])
+        Parameter("body_avatar", value=str(DEMO_AVATAR)), Parameter("inner_body.poisson_depth", value=7)])
     executor.add_node(node)
     assert spin_until(executor, lambda: meshes.get_subscription_count() > 0, timeout=10.0)
 
@@ -156,7 +155,7 @@ def test_recovery_node_rests_the_garments_within_the_budget_and_drops_bad_avatar
     segmented = probe.publisher("segmented_avatar", AvatarModel)
     probe.listen("avatar", AvatarModel)
     node = RecoveryNode(context=rclpy_context, parameter_overrides=[
-        Parameter("target_vertex_count", value=600), Parameter("max_iterations", value=8)])
+        Parameter("target_vertex_count", value=600), Parameter("recovery.max_iterations", value=8)])
     executor.add_node(node)
     assert spin_until(executor, lambda: segmented.get_subscription_count() > 0, timeout=10.0)
 
@@ -181,22 +180,3 @@ def test_recovery_node_rests_the_garments_within_the_budget_and_drops_bad_avatar
     assert spin_until(executor, lambda: any(values.get("recoveries") == "1" for _, _, values in probe.diagnostics))
     values = next(values for _, _, values in reversed(probe.diagnostics) if values.get("recoveries") == "1")
     assert all(f"{g.name}_wrinkle_energy_removed" in values for g in avatar.garments)
-
-
-@pytest.mark.parametrize("node_class, config", [(SegmenterNode, "segmenter.yaml"), (RecoveryNode, "recovery.yaml")])
-def test_config_file_sets_every_declared_parameter(ros_env, node_class, config):
-    import rclpy
-    from rclpy.context import Context
-
-    path = REPO / "config" / config
-    values = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
-    context = Context()
-    rclpy.init(context=context, args=["--ros-args", "--params-file", str(path)])
-    try:
-        node = node_class(context=context)
-        declared = {name for name in node.list_parameters([], 0).names
-                    if name not in ("use_sim_time", "start_type_description_service")}
-        assert declared == set(values)
-        node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)

@@ -41,7 +41,7 @@ from cha_bench.dynamics.baselines import (PoseMLPBaseline, PoseMLPConfig, Skinne
                                           start_on_topology, train_graph_model)
 from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig
 from cha_core.dynamics.global_opt import GlobalOptConfig, GlobalOptimizer
-from cha_core.dynamics.inference import ClothDynamics, Projection
+from cha_core.dynamics.inference import DEFAULT_CHECKPOINT, ClothDynamics, Projection
 from cha_core.dynamics.model import LevelConfig, ModelConfig
 from cha_core.dynamics.train import TrainConfig
 from cha_core.garments import GarmentSize
@@ -49,7 +49,6 @@ from cha_core.metrics import signed_distances
 from cha_core.physics import ClothSolver, ClothState, ClothTopology, SolverConfig
 from cha_bench.physics.sweep import ClothScene, SweepRow, describe, resample_garment, score
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "dynamics.pt"
 PREFERRED_CLIPS = ("deepmimic_dance_b", "cmu_131_01", "deepmimic_spin", "deepmimic_punch", "deepmimic_spinkick",
                    "deepmimic_walk")
 """Held-out clips are taken in this order first (moderate motion), then any other held-out clip."""

@@ -20,12 +20,15 @@ prints the table for a checkpoint.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from cha_core.dynamics.sequences import TrainingSequence
+from cha_core.dynamics.inference import Projection
+from cha_core.dynamics.sequences import TrainingSequence, build_sequences
 from cha_core.garments import Material
 from cha_core.metrics.energy import frame_energy
 from cha_core.metrics.penetration import HOOD_THRESHOLD_M, signed_distances
@@ -141,3 +144,31 @@ def format_reports(reports: list[RolloutReport]) -> str:
                      f"{report.strain_p99:7.3f} {report.energy_j_per_kg:10.3f} {report.drift_mm:8.1f} "
                      f"{report.end_drift_mm:6.1f} {report.ms_per_frame:9.1f}")
     return "\n".join(lines)
+
+
+def evaluate_checkpoint(checkpoint: Path, frames: int, garments: tuple[str, ...], clips: tuple[str, ...],
+                        reference_frames: int = 0, progress: bool = True,
+                        tether_slack: float = Projection().tether_slack) -> str:
+    """The held-out rollout table of a checkpoint (evaluate.py), one cotton material per garment;
+    "network" ends each step with Projection(tether_slack=tether_slack), "raw net" with none."""
+    from cha_bench.dynamics.evaluate import evaluate_rollout, format_reports
+    from cha_core.dynamics.inference import ClothDynamics
+    from cha_core.dynamics.sequences import held_out_recipe
+    from cha_core.garments import MATERIAL_PRESETS
+
+    sequences = build_sequences(held_out_recipe(frames, garments, clips), progress=progress, keep_skinned=True)
+    material = MATERIAL_PRESETS["cotton"]
+    network = ClothDynamics(checkpoint, projection=Projection(tether_slack=tether_slack))
+    raw = ClothDynamics(checkpoint, projection=Projection.off())
+    reports = []
+    for sequence in tqdm(sequences, desc="held-out rollouts", unit="sequence", disable=not progress):
+        reports.append(evaluate_rollout("network", sequence, material, frames, network))
+        reports.append(replace(evaluate_rollout("network", sequence, material, frames, raw), method="raw net"))
+        reports.append(evaluate_rollout("skinning", sequence, material, frames))
+        if reference_frames > 0:
+            reports.append(replace(evaluate_rollout("network", sequence, material, reference_frames, network,
+                                                    metric_every=1), method="net short"))
+            reports.append(replace(evaluate_rollout("skinning", sequence, material, reference_frames, metric_every=1),
+                                   method="skin short"))
+            reports.append(evaluate_rollout("reference", sequence, material, reference_frames, metric_every=1))
+    return format_reports(reports)

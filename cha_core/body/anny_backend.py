@@ -16,14 +16,11 @@ Skeleton. The bones are anny's 104 (rig "anny"), with its rest orientations; a p
 rotation per bone in its rest frame, which is anny's "local-bone" parameterization with
 the rest pose as reference (``anny.utils.kinematics.forward_kinematic``).
 
-``python -m cha_core.body.anny_backend --build-cache`` builds anny's model cache in
+``build_cache()`` (run by scripts/setup.sh) builds anny's model cache in
 ``ANNY_CACHE_DIR`` (about 2-3 minutes and ~830 MB on a fresh machine; seconds when present).
 """
 from __future__ import annotations
 
-import argparse
-import os
-import sys
 import time
 from pathlib import Path
 
@@ -206,21 +203,3 @@ def build_cache() -> float:
     print(f"anny ready: {model.bone_count} bones, {model.template_vertices.shape[0]} vertices, "
           f"{seconds:.1f} s", flush=True)
     return seconds
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m cha_core.body.anny_backend", description=__doc__.split("\n")[0])
-    parser.add_argument("--build-cache", action="store_true",
-                        help="build anny's model cache in ANNY_CACHE_DIR (no-op when present)")
-    args = parser.parse_args(argv)
-    if not args.build_cache:
-        parser.print_help()
-        return 2
-    if "ANNY_CACHE_DIR" not in os.environ:
-        print("ANNY_CACHE_DIR is not set: anny uses ~/.cache/anny", file=sys.stderr)
-    build_cache()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from cha_core.render import SEMANTIC_CLASSES, normal_to_color  # noqa: E402
+from cha_core.plotting import pyplot
+from cha_core.render import SEMANTIC_CLASSES, normal_to_color
+from cha_core.data.frames import FRAME_CHANNELS, render_subject, sample_poses
+from cha_core.data.loaders import ReconDataset
+from cha_core.data.sets import item_seed
+from cha_core.data.storage import INDEX_NAME
 
 LABEL_COLORS = np.array([[0, 0, 0], [230, 190, 160], [90, 50, 20], [220, 60, 60], [60, 90, 220],
                          [170, 60, 200], [240, 200, 40]], np.uint8)
@@ -28,6 +30,7 @@ def write_contact_sheet(path: str | Path, samples: list[dict], titles: list[str]
     Each sample holds rgb (P, N, H, W, 3), labels (P, N, H, W), mask (P, N, H, W) and
     optionally normal (P, N, H, W, 3); pose 0 is the A-pose, the last pose is shown posed.
     """
+    plt = pyplot()
     if len(samples) != len(titles) or not samples:
         raise ValueError("need one title per sample and at least one sample")
     columns = ["A-pose", "posed", "posed, opposite view", "labels", "normals"]
@@ -48,7 +51,7 @@ def write_contact_sheet(path: str | Path, samples: list[dict], titles: list[str]
             if row == 0:
                 axis.set_title(columns[column], fontsize=9)
         axes[row, 0].set_ylabel(title, fontsize=8)
-    handles = [matplotlib.patches.Patch(color=LABEL_COLORS[i] / 255.0, label=name)
+    handles = [Patch(color=LABEL_COLORS[i] / 255.0, label=name)
                for i, name in enumerate(SEMANTIC_CLASSES) if i > 0]
     figure.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
     figure.tight_layout(rect=(0, 0.04, 1, 1))
@@ -57,3 +60,26 @@ def write_contact_sheet(path: str | Path, samples: list[dict], titles: list[str]
     figure.savefig(path, dpi=90)
     plt.close(figure)
     return path
+
+
+def preview_samples(data_dir: Path, subjects: int, seed: int, resolution: int) -> tuple[list[dict], list[str]]:
+    """The first `subjects` recon items of data_dir/recon, or as many generated in memory."""
+    recon_dir = data_dir / "recon"
+    if (recon_dir / INDEX_NAME).is_file():
+        dataset = ReconDataset(recon_dir)
+        samples = [dataset[index] for index in range(min(subjects, len(dataset)))]
+        return samples, [f"{s['meta']['subject_id']}\n{'+'.join(s['meta']['outfit'])}" for s in samples]
+    from cha_core.body.anny_backend import AnnyBody
+    from cha_core.data.subjects import make_subject
+    from cha_core.render import Renderer
+
+    anny, samples, titles = AnnyBody(), [], []
+    with Renderer() as renderer:
+        for index in range(subjects):
+            subject_seed = item_seed(seed, "recon", index)
+            subject = make_subject(subject_seed, f"preview-{index}", anny=anny)
+            rng = np.random.default_rng([subject_seed, 1])
+            samples.append(render_subject(renderer, subject, sample_poses(rng, subject, 1), 2, resolution, rng,
+                                          FRAME_CHANNELS["recon"]))
+            titles.append(f"{subject.subject_id}\n{'+'.join(subject.meta['outfit'])}")
+    return samples, titles

@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 
+from cha_core.config import setting
 from cha_core.dynamics.features import BodyFrame
 from cha_core.dynamics.global_terms import (PlaneHingeTerm, SpatialTerm, TargetTerm, temporal_targets,
                                             uniform_laplacian)
@@ -75,24 +76,26 @@ class GlobalOptConfig:
     gradient steps per iteration; backtracking: step halvings allowed when the energy rises.
     """
 
-    spatial: bool = True
-    temporal: bool = True
-    separation: bool = True
-    collision: bool = True
-    data_weight: float = 1.0
-    spatial_weight: float = 1.0
-    velocity_weight: float = 0.3
-    acceleration_weight: float = 0.1
-    separation_weight: float = 1e3
-    separation_margin_m: float = DEFAULT_LAYER_MARGIN_M
-    separation_radius_m: float = 0.03
-    collision_weight: float = 1e4
-    collision_margin_m: float = 2e-3
-    collision_radius_m: float = 0.05
-    contact_search_every: int = 1
-    iterations: int = 2
-    cg_iterations: int = 4
-    backtracking: int = 4
+    spatial: bool = setting(True, "spatial smoothness term (Laplacian against the prediction)")
+    temporal: bool = setting(True, "temporal terms: velocity and acceleration smoothness")
+    separation: bool = setting(True, "layer separation term (outer garment outside the inner one)")
+    collision: bool = setting(True, "body collision term (one plane per vertex)")
+    data_weight: float = setting(1.0, "weight of staying at the network's prediction (> 0: keeps the system definite)")
+    spatial_weight: float = setting(1.0, "weight of the spatial smoothness term")
+    velocity_weight: float = setting(0.3, "weight of the velocity smoothness term")
+    acceleration_weight: float = setting(0.1, "weight of the acceleration smoothness term")
+    separation_weight: float = setting(1e3, "weight of the separation hinge")
+    separation_margin_m: float = setting(DEFAULT_LAYER_MARGIN_M, "gap kept between layers, m")
+    separation_radius_m: float = setting(0.03, "outer vertices within this of the inner garment (canonical pose) "
+                                               "get a separation correspondence, m")
+    collision_weight: float = setting(1e4, "weight of the body collision hinge (10x separation: the body wins)")
+    collision_margin_m: float = setting(2e-3, "gap kept outside the body, m")
+    collision_radius_m: float = setting(0.05, "vertices farther than this from the body get no collision plane, m")
+    contact_search_every: int = setting(1, "frames between full KD-tree searches of each vertex's nearest body "
+                                           "vertex (tracked over 1-rings in between)")
+    iterations: int = setting(2, "Gauss-Newton iterations per frame (0: the prediction passes through)")
+    cg_iterations: int = setting(4, "conjugate-gradient steps per Gauss-Newton iteration")
+    backtracking: int = setting(4, "step halvings allowed when the energy rises")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -124,20 +127,6 @@ class GlobalOptConfig:
         if "all" in terms:
             return replace(self, spatial=False, temporal=False, separation=False, collision=False, iterations=0)
         return replace(self, **{term: False for term in terms})
-
-    @classmethod
-    def from_dict(cls, values: Mapping) -> "GlobalOptConfig":
-        """From a mapping of field names (unknown keys raise ValueError)."""
-        known = {item.name: item for item in fields(cls)}
-        unknown = set(values) - set(known)
-        if unknown:
-            raise ValueError(f"unknown global_opt settings {sorted(unknown)}; settings are {sorted(known)}")
-        converted = {}
-        for key, value in values.items():
-            kind = known[key].type
-            converted[key] = (bool(value) if kind in ("bool", bool) else
-                              int(value) if kind in ("int", int) else float(value))
-        return cls(**converted)
 
 
 @dataclass

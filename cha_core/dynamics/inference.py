@@ -27,9 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cha_core.config import config_from_dict
 from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig, GarmentGraph, GraphCache, frame_inputs
 from cha_core.dynamics.graph import StrainLimiter, push_out_of_body, tether_to_anchor, without_inward_motion
-from cha_core.dynamics.model import ClothDynamicsNet, TracedNet, integrate
+from cha_core.dynamics.model import ClothDynamicsNet, ModelConfig, TracedNet, integrate
 from cha_core.dynamics.sequences import START_CLEARANCE_M, clear_of_body
 from cha_core.garments import Material
 from cha_core.physics import body_contacts
@@ -138,11 +139,9 @@ class ClothDynamics:
 
     def __init__(self, checkpoint: str | Path | dict = DEFAULT_CHECKPOINT, rebuild_every: int | None = None,
                  projection: Projection | None = None, traced: bool = True, garment_threads: int = 1):
-        from cha_core.dynamics.train import model_config_from_dict
-
         state = checkpoint if isinstance(checkpoint, dict) else torch.load(
             Path(checkpoint), map_location="cpu", weights_only=False)
-        model = ClothDynamicsNet(model_config_from_dict(state["model_config"]))
+        model = ClothDynamicsNet(config_from_dict(ModelConfig, state["model_config"]))
         model.load_state_dict(state["model"])
         features = FeatureConfig(**state["feature_config"])
         self._setup(model, features if rebuild_every is None else replace(features, rebuild_every=rebuild_every),

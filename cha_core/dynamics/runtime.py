@@ -28,13 +28,14 @@ restarted the same way and says so in the effects.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from cha_core.avatar.model import Avatar
 from cha_core.body.smplx_layout import SmplxParams
+from cha_core.config import setting
 from cha_core.drive.poser import AvatarPoser
 from cha_core.dynamics.global_opt import GlobalOptConfig, GlobalOptimizer
 from cha_core.dynamics.inference import DEFAULT_CHECKPOINT, ClothDynamics
@@ -69,29 +70,29 @@ def rotation_to_y_up(up) -> np.ndarray:
 
 @dataclass(frozen=True)
 class AnimatorConfig:
-    """Settings of a GarmentAnimator.
+    """Settings of a GarmentAnimator (the `dynamics` node's parameters; see the module docstring
+    for the gap and restart rules)."""
 
-    solver: one of SOLVERS; checkpoint: the dynamics network (network solvers);
-    frame_time_s: the nominal frame time the network steps with; up: the world's up direction
-    in the input frame; catch_up_after: stamp gaps beyond this many frame times are bridged;
-    restart_after_s: larger gaps (and stamps that do not increase) restart from skinning;
-    max_deviation_m: a simulated vertex farther than this from its skinned position restarts
-    its garment; effects: the planner's settings; global_opt: the global optimisation's;
-    reference: the ClothSolver settings of the reference solver (its budget = the planner's);
-    garment_threads: simulated garments the network steps at once (ClothDynamics.garment_threads).
-    """
-
-    solver: str = "network+global"
-    checkpoint: str = str(DEFAULT_CHECKPOINT)
-    frame_time_s: float = 1.0 / 30.0
-    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
-    catch_up_after: float = 1.5
-    restart_after_s: float = 1.0
-    max_deviation_m: float = 0.5
-    effects: EffectsConfig = field(default_factory=EffectsConfig)
-    global_opt: GlobalOptConfig = field(default_factory=GlobalOptConfig)
-    reference: SolverConfig = field(default_factory=lambda: SolverConfig(max_iterations=20))
-    garment_threads: int = 1
+    solver: str = setting("network+global", f"garment solver, one of {SOLVERS}")
+    checkpoint: str = setting(str(DEFAULT_CHECKPOINT), "dynamics network checkpoint of the network solvers "
+                                                       "(`cha train dynamics`)")
+    frame_time_s: float = setting(1.0 / 30.0, "nominal frame time of the input and the network's step, s")
+    up: tuple[float, float, float] = setting((0.0, -1.0, 0.0), "world up direction in the input frame "
+                                                               "(the camera optical frame: y down)")
+    catch_up_after: float = setting(1.5, "stamp gaps beyond this many frame times are bridged by the skinning "
+                                         "delta")
+    restart_after_s: float = setting(1.0, "larger stamp gaps (or stamps that do not increase) restart every "
+                                          "garment from the skinned pose, s")
+    max_deviation_m: float = setting(0.5, "a garment straying this far from its skinned pose restarts from it, m")
+    effects: EffectsConfig = setting(factory=EffectsConfig, description="the effects planner's settings")
+    global_opt: GlobalOptConfig = setting(factory=GlobalOptConfig, description="the per-frame global "
+                                                                                "optimisation's settings")
+    reference: SolverConfig = setting(factory=lambda: SolverConfig(max_iterations=20), ros=False,
+                                      description="ClothSolver settings of the reference solver (its budget: "
+                                                  "the planner's)")
+    garment_threads: int = setting(2, "simulated garments the network steps at once, each on its own thread "
+                                      "(ClothDynamics.garment_threads; 2 garments on 2 cores: 8k vertices in "
+                                      "31 ms instead of 53)")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -373,33 +374,3 @@ class GarmentAnimator:
             if self._stepper is not None:
                 self._stepper.reset(body_sim, {n: positions[n] for n in self._names}, skinned)
         return positions
-
-
-def animator_config_from_parameters(values: dict) -> AnimatorConfig:
-    """An AnimatorConfig from flat parameters: the AnimatorConfig fields plus `global_opt.<field>`
-    and `effects_file` (an EffectsConfig YAML; `effects.<setting>` keys override it)."""
-    values = dict(values)
-    effects_values = {}
-    if values.get("effects_file"):
-        effects_values = dict(EffectsConfig.from_yaml(values["effects_file"]).__dict__)
-    values.pop("effects_file", None)
-    for key in [key for key in values if key.startswith("effects.")]:
-        setting = key[len("effects."):]
-        if setting.startswith("force."):
-            effects_values.setdefault("force", {})[setting[len("force."):]] = values.pop(key)
-        else:
-            effects_values[setting] = values.pop(key)
-    global_values = {key[len("global_opt."):]: values.pop(key) for key in list(values) if key.startswith("global_opt.")}
-    known = {item.name for item in fields(AnimatorConfig)} - {"effects", "global_opt", "reference"}
-    unknown = set(values) - known
-    if unknown:
-        raise ValueError(f"unknown dynamics settings {sorted(unknown)}; settings are {sorted(known)}")
-    if "up" in values:
-        values["up"] = tuple(float(v) for v in values["up"])
-    for name in ("frame_time_s", "catch_up_after", "restart_after_s", "max_deviation_m"):
-        if name in values:
-            values[name] = float(values[name])
-    if "garment_threads" in values:
-        values["garment_threads"] = int(values["garment_threads"])
-    return AnimatorConfig(**values, effects=EffectsConfig.from_dict(effects_values),
-                          global_opt=GlobalOptConfig.from_dict(global_values))

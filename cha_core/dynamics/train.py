@@ -26,17 +26,11 @@ Logged loss: the physics loss minus that of the inertial guess 2x_t − x_{t−1
 output), in J/kg; it starts at 0 and goes negative as the network learns (gradients are the
 same as for the plain loss, the difference only removes the frame-to-frame offset of gravity).
 
-    cha train dynamics [--steps N] [--minutes M] [--resume] [--out out/train] ...
-writes out/train/dynamics.pt (model, configs, data recipe, command, held-out evaluation data,
-optimiser, history; resumable with --resume) and out/train/dynamics_loss.png.
-    cha train dynamics --evaluate [--checkpoint PATH] [--eval-frames 90] [--reference-frames N]
-prints the held-out rollout table (evaluate.py) of a checkpoint instead of training.
+The command line is `cha train dynamics` (cha_ros.train_dynamics_cli).
 """
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -45,19 +39,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cha_core.plotting import loss_axes, plot_running_mean
-from cha_core.dynamics.features import (BodyFrame, BodySurface, FeatureConfig, GarmentGraph, GraphCache,
-                                        frame_inputs, normalised_material)
+from cha_core.dynamics.features import (BodyFrame, BodySurface, FeatureConfig, GarmentGraph, GraphCache, frame_inputs,
+                                        normalised_material)
 from cha_core.dynamics.graph import StrainLimiter
 from cha_core.dynamics.inference import DEFAULT_PROJECTION_CLEARANCE_M, Projection
-from cha_core.dynamics.loss import (DEFAULT_COLLISION_DEPTH_CLIP_M, DEFAULT_FRICTION_DISTANCE_M,
-                                    DEFAULT_FRICTION_STIFFNESS, GarmentPhysics, friction_contact, friction_loss, physics_loss,
-                                    step_problem)
-from cha_core.dynamics.model import ClothDynamicsNet, LevelConfig, ModelConfig, integrate, parameter_count
-from cha_core.dynamics.sequences import (DEFAULT_CLIPS, DEFAULT_GARMENTS, HELD_OUT_CLIPS, HELD_OUT_SEED_START,
-                                         TrainingSequence, build_sequences, check_not_held_out, default_recipe,
-                                         recipe_from_dicts, recipe_to_dicts)
+from cha_core.dynamics.loss import (DEFAULT_COLLISION_DEPTH_CLIP_M, DEFAULT_FRICTION_DISTANCE_M, GarmentPhysics,
+                                    friction_contact, friction_loss, physics_loss, step_problem)
+from cha_core.dynamics.model import ClothDynamicsNet, ModelConfig, integrate, parameter_count
+from cha_core.dynamics.sequences import TrainingSequence
 from cha_core.garments import sample_material
+from cha_core.plotting import loss_axes, plot_running_mean
 
 STAGES = ("coarse", "fine")
 _LEVELS = {"coarse": "coarse", "fine": "both"}  # ClothDynamicsNet levels run in each stage
@@ -340,11 +331,6 @@ class Trainer:
         self.history = [HistoryEntry(**entry) for entry in state["history"]]
 
 
-def model_config_from_dict(values: dict) -> ModelConfig:
-    return ModelConfig(LevelConfig(**values["coarse"]), LevelConfig(**values["fine"]),
-                       float(values["acceleration_scale"]))
-
-
 def plot_history(history: list[HistoryEntry], path: str | Path, switch_step: int | None = None) -> Path:
     """Loss curve PNG: relative loss per step and its running mean, the stage switch marked."""
     with loss_axes(path, "cloth dynamics self-supervised training", "physics loss − inertial guess (J/kg)") as axis:
@@ -357,127 +343,3 @@ def plot_history(history: list[HistoryEntry], path: str | Path, switch_step: int
     return Path(path)
 
 
-def _parser() -> argparse.ArgumentParser:
-    defaults, features, model = TrainConfig(), FeatureConfig(), ModelConfig()
-    parser = argparse.ArgumentParser(prog="cha train dynamics", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="out/train", help="output folder (checkpoint, loss PNG)")
-    parser.add_argument("--checkpoint", default=None, help="checkpoint path (default OUT/dynamics.pt)")
-    parser.add_argument("--resume", action="store_true", help="continue from the checkpoint")
-    parser.add_argument("--steps", type=int, default=defaults.steps, help="total optimisation steps")
-    parser.add_argument("--minutes", type=float, default=defaults.minutes, help="total training minutes")
-    parser.add_argument("--coarse-fraction", type=float, default=defaults.coarse_fraction)
-    parser.add_argument("--learning-rate", type=float, default=defaults.learning_rate)
-    parser.add_argument("--rollout-frames", type=int, default=defaults.rollout_frames)
-    parser.add_argument("--strain-limit-iterations", type=int, default=defaults.strain_limit_iterations,
-                        help="strain limiting passes at the end of each training-rollout step (0: off; "
-                             "also applies on --resume)")
-    parser.add_argument("--friction-stiffness", type=float, default=defaults.friction_stiffness,
-                        help="contact friction κ of the loss, 1/s² (0: frictionless body, as the shipped checkpoint; "
-                             f"{DEFAULT_FRICTION_STIFFNESS:g} is the loss module's suggestion; also applies on --resume)")
-    parser.add_argument("--sequences", type=int, default=21, help="training sequences to build")
-    parser.add_argument("--frames", type=int, default=90, help="frames per sequence (at most)")
-    parser.add_argument("--garments", default=",".join(DEFAULT_GARMENTS), help="comma-separated garment types")
-    parser.add_argument("--clips", default=",".join(DEFAULT_CLIPS), help="comma-separated motion clips")
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--k", type=int, default=features.k, help="KNN neighbours")
-    parser.add_argument("--coarse-ratio", type=float, default=features.coarse_ratio)
-    parser.add_argument("--coarse-latent", type=int, default=model.coarse.latent)
-    parser.add_argument("--coarse-steps", type=int, default=model.coarse.steps)
-    parser.add_argument("--fine-latent", type=int, default=model.fine.latent)
-    parser.add_argument("--fine-steps", type=int, default=model.fine.steps)
-    parser.add_argument("--rebuild-every", type=int, default=features.rebuild_every,
-                        help="frames between KNN graph rebuilds")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--no-progress", action="store_true")
-    parser.add_argument("--evaluate", action="store_true",
-                        help="instead of training: roll the checkpoint out on the held-out clips and bodies "
-                             "(network, network without projection, skinning; --reference adds the solver)")
-    parser.add_argument("--eval-frames", type=int, default=90, help="frames per held-out rollout")
-    parser.add_argument("--eval-garments", default="tshirt,pants,dress,tanktop")
-    parser.add_argument("--eval-clips", default=",".join(HELD_OUT_CLIPS[:2]))
-    parser.add_argument("--tether-slack", type=float, default=Projection().tether_slack,
-                        help="with --evaluate: the projection's tether slack, m (0: no tether)")
-    parser.add_argument("--reference-frames", type=int, default=0,
-                        help="with --evaluate: also run the reference solver for this many frames (slow)")
-    return parser
-
-
-def evaluate_checkpoint(checkpoint: Path, frames: int, garments: tuple[str, ...], clips: tuple[str, ...],
-                        reference_frames: int = 0, progress: bool = True,
-                        tether_slack: float = Projection().tether_slack) -> str:
-    """The held-out rollout table of a checkpoint (evaluate.py), one cotton material per garment;
-    "network" ends each step with Projection(tether_slack=tether_slack), "raw net" with none."""
-    from cha_bench.dynamics.evaluate import evaluate_rollout, format_reports
-    from cha_core.dynamics.inference import ClothDynamics
-    from cha_core.dynamics.sequences import held_out_recipe
-    from cha_core.garments import MATERIAL_PRESETS
-
-    sequences = build_sequences(held_out_recipe(frames, garments, clips), progress=progress, keep_skinned=True)
-    material = MATERIAL_PRESETS["cotton"]
-    network = ClothDynamics(checkpoint, projection=Projection(tether_slack=tether_slack))
-    raw = ClothDynamics(checkpoint, projection=Projection.off())
-    reports = []
-    for sequence in tqdm(sequences, desc="held-out rollouts", unit="sequence", disable=not progress):
-        reports.append(evaluate_rollout("network", sequence, material, frames, network))
-        reports.append(replace(evaluate_rollout("network", sequence, material, frames, raw), method="raw net"))
-        reports.append(evaluate_rollout("skinning", sequence, material, frames))
-        if reference_frames > 0:
-            reports.append(replace(evaluate_rollout("network", sequence, material, reference_frames, network,
-                                                    metric_every=1), method="net short"))
-            reports.append(replace(evaluate_rollout("skinning", sequence, material, reference_frames, metric_every=1),
-                                   method="skin short"))
-            reports.append(evaluate_rollout("reference", sequence, material, reference_frames, metric_every=1))
-    return format_reports(reports)
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    torch.set_num_threads(max(1, args.threads))
-    out = Path(args.out)
-    checkpoint = Path(args.checkpoint) if args.checkpoint else out / "dynamics.pt"
-    if args.evaluate:
-        print(evaluate_checkpoint(checkpoint, args.eval_frames, tuple(args.eval_garments.split(",")),
-                                  tuple(args.eval_clips.split(",")), args.reference_frames, not args.no_progress,
-                                  args.tether_slack))
-        return 0
-    state = None
-    if args.resume:
-        if not checkpoint.exists():
-            print(f"no checkpoint to resume at {checkpoint}")
-            return 2
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        recipe = recipe_from_dicts(state["recipe"])
-        model_config = model_config_from_dict(state["model_config"])
-        feature_config = FeatureConfig(**state["feature_config"])
-        train_config = replace(TrainConfig(**state["train_config"]), steps=args.steps, minutes=args.minutes,
-                               strain_limit_iterations=args.strain_limit_iterations,
-                               friction_stiffness=args.friction_stiffness)
-    else:
-        recipe = default_recipe(args.sequences, args.frames, args.seed, tuple(args.garments.split(",")),
-                                tuple(args.clips.split(",")))
-        check_not_held_out(recipe)
-        model_config = ModelConfig(LevelConfig(args.coarse_latent, args.coarse_steps),
-                                   LevelConfig(args.fine_latent, args.fine_steps))
-        feature_config = replace(FeatureConfig(), k=args.k, coarse_ratio=args.coarse_ratio,
-                                 rebuild_every=args.rebuild_every)
-        train_config = TrainConfig(steps=args.steps, minutes=args.minutes, coarse_fraction=args.coarse_fraction,
-                                   learning_rate=args.learning_rate, rollout_frames=args.rollout_frames,
-                                   strain_limit_iterations=args.strain_limit_iterations,
-                                   friction_stiffness=args.friction_stiffness, seed=args.seed)
-    sequences = build_sequences(recipe, progress=not args.no_progress)
-    command = "cha train dynamics " + " ".join(sys.argv[1:] if argv is None else argv)
-    provenance = {"command": command if state is None else state.get("command", ""),
-                  "resumed_with": [] if state is None else list(state.get("resumed_with", [])) + [command],
-                  "held_out": {"clips": list(HELD_OUT_CLIPS), "subject_seeds_from": HELD_OUT_SEED_START}}
-    trainer = Trainer(sequences, model_config, feature_config, train_config, recipe_to_dicts(recipe), provenance)
-    if state is not None:
-        trainer.restore(state)
-    print(f"model: {parameter_count(trainer.model):,} parameters; {len(sequences)} sequences, "
-          f"{sum(len(s.rest_vertices) for s in sequences) / len(sequences):.0f} garment vertices on average")
-    trainer.run(progress=not args.no_progress, checkpoint=checkpoint)
-    plot = plot_history(trainer.history, out / "dynamics_loss.png", trainer.stage_switch_step)
-    recent = [entry.relative_loss for entry in trainer.history[-100:]]
-    print(f"{trainer.step} steps, stage {trainer.stage}, {trainer.seconds / 60:.1f} min; recent mean relative "
-          f"loss {np.mean(recent):+.4f} J/kg; checkpoint {checkpoint} "
-          f"({checkpoint.stat().st_size / 1e6:.1f} MB); curve {plot}")
-    return 0

@@ -1,6 +1,6 @@
 """Scene effects planner: which cloth effects to simulate for the avatar, motion and viewer.
 
-- config: EffectsConfig (thresholds in SI units, per-effect force overrides; config/effects.yaml).
+- config: EffectsConfig (thresholds in SI units, per-effect force overrides).
 - analysis: analyze_avatar (garment fit, layer overlaps; once per avatar), body_motion,
   layer_gap (posed distance between layers), view_fraction (per frame).
 - planner: plan_frame -> FramePlan (per-garment mode, terms, separation pairs, budget, reasons;

@@ -14,50 +14,44 @@ last iteration gains orders of magnitude), and 1-3 iterations warm-started from 
 delta prediction cost 2-12 mm (2 iterations diverged on a falling shell); see planner.py.
 
 force[effect] = True keeps the effect everywhere, False drops it everywhere, None (the
-default) lets the planner decide from the avatar, the motion and the viewer.
+default) lets the planner decide from the avatar, the motion and the viewer; as flat settings
+(ROS parameters: `effects.force.<effect>`) these are the words keep / drop / auto.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
+from dataclasses import dataclass, replace
 
-import yaml
+from cha_core.config import setting
 
-_INTEGER_SETTINGS = ("revalidate_frames",)
 EFFECTS = ("separation", "cloth_dynamics", "inertia", "offscreen_simulation")
+FORCE_NAMES = {"auto": None, "keep": True, "drop": False}
 
 
 @dataclass(frozen=True)
 class EffectsConfig:
-    """Planner thresholds (SI units) and overrides.
+    """Planner thresholds (SI units) and overrides; cha_core.effects.planner says how each is used.
 
-    tight_fit_m: a garment whose largest canonical-pose distance to the body is below this
-        counts as tight (m); a tight garment is carried cheaply (skin + projection) only while
-        the simulation measurably agrees with that (drape_tolerance_m).
-    drape_tolerance_m: a tight garment is carried cheaply when its last simulated step left
-        the cheap path (its previous state carried by the skinning delta and projected out of
-        the body) by less than this, largest vertex distance (m).
-    revalidate_frames: a garment carried cheaply is simulated again after this many frames to
-        measure the deviation anew (so the cheap path never runs on a stale measurement).
-    overlap_distance_m: an outer-garment vertex overlaps an inner garment when the inner
-        surface lies between it and the body and is closer than this (m); layers apart in the
-        canonical pose keep separation while, posed, they come closer than this + the frame's
-        reach (cha_core.effects.planner, rule 4).
-    still_speed_mps: body (and garment) vertex speed below which the body counts as still (m/s).
-    view_margin_px: a garment counts as in view when a vertex projects inside the image
-        grown by this margin (pixels).
-    projection_margin_m: cheap paths push garment vertices at least this far outside the body (m).
-    force: {effect: True | False | None} overrides, keys in EFFECTS.
+    A tight garment is carried cheaply (skin + projection) only while the simulation measurably
+    agrees with that (drape_tolerance_m), and is simulated again every revalidate_frames frames so
+    that the cheap path never runs on a stale measurement. Layers apart in the canonical pose keep
+    separation while, posed, they come closer than overlap_distance_m + the frame's reach (rule 4).
     """
 
-    tight_fit_m: float = 0.02
-    drape_tolerance_m: float = 5e-4
-    revalidate_frames: int = 4
-    overlap_distance_m: float = 0.03
-    still_speed_mps: float = 0.05
-    view_margin_px: float = 32.0
-    projection_margin_m: float = 2e-3
-    force: dict[str, bool | None] = field(default_factory=lambda: {effect: None for effect in EFFECTS})
+    tight_fit_m: float = setting(0.02, "a garment whose largest canonical distance to the body is below this "
+                                       "counts as tight, m")
+    drape_tolerance_m: float = setting(5e-4, "a tight garment is carried cheaply while its last simulated step "
+                                             "left the cheap path by less than this (largest vertex distance), m")
+    revalidate_frames: int = setting(4, "a cheaply carried garment is simulated again after this many frames")
+    overlap_distance_m: float = setting(0.03, "an outer-garment vertex overlaps an inner garment closer than this "
+                                              "between it and the body, m")
+    still_speed_mps: float = setting(0.05, "body and garment vertex speed below which the body counts as still, m/s")
+    view_margin_px: float = setting(32.0, "a garment is in view when a vertex projects inside the image grown by "
+                                          "this margin, px")
+    projection_margin_m: float = setting(2e-3, "cheap paths push garment vertices at least this far outside the "
+                                               "body, m")
+    force: dict[str, bool | None] = setting(factory=lambda: {effect: None for effect in EFFECTS},
+                                            description="per-effect override: keep, drop or auto (the planner "
+                                                        "decides)", names=FORCE_NAMES)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -67,9 +61,8 @@ class EffectsConfig:
                      "view_margin_px", "projection_margin_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in _INTEGER_SETTINGS:
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if not (isinstance(self.revalidate_frames, int) and self.revalidate_frames >= 1):
+            raise ValueError(f"revalidate_frames must be an integer >= 1, got {self.revalidate_frames!r}")
         unknown = set(self.force) - set(EFFECTS)
         if unknown:
             raise ValueError(f"unknown effects in force: {sorted(unknown)}; effects are {EFFECTS}")
@@ -85,38 +78,4 @@ class EffectsConfig:
 
     def with_force(self, **overrides: bool | None) -> "EffectsConfig":
         """A copy with some overrides changed, e.g. with_force(separation=False)."""
-        force = dict(self.force)
-        force.update(overrides)
-        values = asdict(self)
-        values["force"] = force
-        return EffectsConfig(**values)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> "EffectsConfig":
-        """From a mapping of field names (unknown keys raise ValueError). Overrides come as a
-        `force` mapping or as flat `force.<effect>` keys (ROS parameters); the string "auto"
-        means None (ROS parameters cannot be null); effects not given stay None."""
-        values = dict(values)
-        force = {effect: None for effect in EFFECTS}
-        force.update(values.pop("force", None) or {})
-        for key in [key for key in values if key.startswith("force.")]:
-            force[key[len("force."):]] = values.pop(key)
-        force = {effect: None if value == "auto" else value for effect, value in force.items()}
-        known = {f.name for f in fields(cls)} - {"force"}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown effects settings {sorted(unknown)}; settings are {sorted(known)}")
-        return cls(**{key: _as_int(key, value) if key in _INTEGER_SETTINGS else float(value)
-                      for key, value in values.items()}, force=force)
-
-    @classmethod
-    def from_yaml(cls, path: str | Path) -> "EffectsConfig":
-        """From a YAML file: either the settings at the top level or under `effects:`."""
-        data = yaml.safe_load(Path(path).read_text()) or {}
-        return cls.from_dict(data.get("effects", data))
-
-
-def _as_int(key: str, value) -> int:
-    if float(value) != int(float(value)):
-        raise ValueError(f"{key} must be an integer, got {value!r}")
-    return int(float(value))
+        return replace(self, force={**self.force, **overrides})

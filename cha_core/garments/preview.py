@@ -3,16 +3,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.collections import PolyCollection
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
-
-from cha_core.avatar.model import Avatar, GarmentData  # noqa: E402
-from cha_core.garments import geometry  # noqa: E402
-from cha_core.garments.templates import GarmentBody  # noqa: E402
+from cha_core.avatar.model import Avatar, GarmentData
+from cha_core.garments import geometry
+from cha_core.garments.templates import GarmentBody
+from cha_core.plotting import pyplot
 
 _LIGHT = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
 
@@ -42,6 +39,7 @@ def write_garment_preview(path: str | Path, body: Avatar | GarmentBody, garments
 
     outfits: groups of garment indices drawn together; default one panel per garment.
     """
+    plt = pyplot()
     prepared = body if isinstance(body, GarmentBody) else GarmentBody.from_avatar(body)
     outfits = outfits or [[index] for index in range(len(garments))]
     front = np.stack([-prepared.lateral, prepared.up, prepared.forward])

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from cha_core.config import setting
 from cha_core.body.smplx_layout import NUM_BODY_JOINTS, SMPLX_BODY_JOINTS, SMPLX_BODY_PARENTS
 from cha_core.metrics.alignment import similarity_align, similarity_transform
 
@@ -241,25 +242,17 @@ def landmarks_to_smplx(world: np.ndarray, visibility: np.ndarray,
 class FitConfig:
     """Weights and iteration counts of the keypoint fit (residuals are metres or radians)."""
 
-    full_iterations: int = 25
-    """Levenberg-Marquardt iterations of a full fit (keyframes)."""
-    warm_iterations: int = 3
-    """Iterations of a fit warm-started from the previous frame."""
-    landmark_weight: float = 1.0
-    prior_weight: float = 3e-4
-    """Pose prior on observed limb joints (per rad)."""
-    torso_prior_weight: float = 5e-3
-    """Pose prior on the spine, neck and collars (not observed directly)."""
-    twist_prior_weight: float = 2e-3
-    """Prior on the limbs' rotation about their bone axis (not observable from joint positions)."""
-    limit_weight: float = 1.0
-    """Knee / elbow hyper-extension penalty."""
-    temporal_weight: float = 0.01
-    """Pull towards the previous frame's pose in warm-started fits."""
-    min_confidence: float = 0.2
-    """Landmarks below this visibility are left out of the fit."""
-    damping: float = 1e-3
-    """Initial Levenberg-Marquardt damping (relative to the normal matrix diagonal)."""
+    full_iterations: int = setting(25, "Levenberg-Marquardt iterations of a full fit (keyframes)")
+    warm_iterations: int = setting(3, "iterations of a fit warm-started from the previous frame")
+    landmark_weight: float = setting(1.0, "weight of the landmark residuals (m)")
+    prior_weight: float = setting(3e-4, "pose prior on observed limb joints (per rad)")
+    torso_prior_weight: float = setting(5e-3, "pose prior on the spine, neck and collars (not observed directly)")
+    twist_prior_weight: float = setting(2e-3, "prior on the limbs' rotation about their bone axis (not observable "
+                                              "from joint positions)")
+    limit_weight: float = setting(1.0, "knee / elbow hyper-extension penalty")
+    temporal_weight: float = setting(0.01, "pull towards the previous frame's pose in warm-started fits")
+    min_confidence: float = setting(0.2, "landmarks below this visibility are left out of the fit")
+    damping: float = setting(1e-3, "initial Levenberg-Marquardt damping (relative to the normal matrix diagonal)")
 
 
 @dataclass

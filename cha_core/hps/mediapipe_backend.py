@@ -20,10 +20,11 @@ Camera. The fitted landmarks (model scale) are matched to the 2D image landmarks
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from cha_core.config import setting
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.hps.fitting import (FIT_LANDMARKS, LANDMARK_INDEX, MEDIAPIPE_LANDMARKS, BodyKeypointModel, FitConfig,
                                   FitResult, KeypointFitter, keypoint_model_from_avatar, landmark_targets,
@@ -118,18 +119,15 @@ class MediaPipePose:
 class HpsConfig:
     """Settings of the MediaPipe HPS backend."""
 
-    model: str = "full"
-    """MediaPipe pose model: lite, full or heavy."""
-    static_image_mode: bool = False
-    min_detection_confidence: float = 0.5
-    min_tracking_confidence: float = 0.5
-    keyframe_interval: int = 30
-    """A full fit every this many frames (warm-started fits in between)."""
-    refit_rms_mm: float = 60.0
-    """A warm fit whose landmark residual exceeds this is redone as a full fit."""
-    assumed_vertical_fov_deg: float = 50.0
-    """Vertical field of view assumed for the translation when no intrinsics are given."""
-    fit: FitConfig = field(default_factory=FitConfig)
+    model: str = setting("full", "MediaPipe pose model: lite, full or heavy")
+    static_image_mode: bool = setting(False, "detect in every frame instead of tracking between frames")
+    min_detection_confidence: float = setting(0.5, "MediaPipe person detection threshold, [0, 1]")
+    min_tracking_confidence: float = setting(0.5, "MediaPipe landmark tracking threshold, [0, 1]")
+    keyframe_interval: int = setting(30, "a full fit every this many frames (warm-started fits in between)")
+    refit_rms_mm: float = setting(60.0, "a warm fit whose landmark residual exceeds this (mm) is redone in full")
+    assumed_vertical_fov_deg: float = setting(50.0, "vertical field of view assumed for the translation when no "
+                                                    "intrinsics are given, deg")
+    fit: FitConfig = setting(factory=FitConfig, description="the keypoint fit of the body model")
 
 
 @dataclass

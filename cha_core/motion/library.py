@@ -10,7 +10,6 @@ the DeepMimic humanoid3d clips in the pybullet wheel (names deepmimic_<motion>).
 """
 from __future__ import annotations
 
-import argparse
 import functools
 import sys
 import time
@@ -23,7 +22,7 @@ from cha_core.motion.bvh import CMU_JOINT_MAP, load_bvh
 from cha_core.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic
 from cha_core.motion.retarget import OUTPUT_FPS, JointMap, MotionClip, SourceMotion, retarget
 
-SHARED_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 CMU_DIRECTORY = SHARED_DATA / "cmu_mocap"
 
 
@@ -135,54 +134,3 @@ def _default_skeleton():
     from cha_core.body.anny_backend import AnnyBody
 
     return AnnyBody().skeleton()
-
-
-def print_retarget_errors(fps: float) -> None:
-    """Per clip: joint error mean / max (mm) and the worst limb bone's mean direction error (deg) on anny.
-
-    The direction error covers the limb and spine bones (thighs, shins, feet, upper arms,
-    forearms, hands, spine, neck, head). The bones that only place a branch (pelvis -> hips,
-    spine3 -> collars, collars -> shoulders) keep anny's rest geometry by design (see
-    cha_core/motion/retarget.py) and differ from the sources' by up to ~60°.
-    """
-    from cha_core.motion.retarget import bone_angle_errors_deg, joint_errors_mm
-    from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS
-
-    branch_bones = ("hip", "collar", "shoulder")
-    limbs = [index - 1 for index, joint in enumerate(SMPLX_BODY_JOINTS)
-             if index and not joint.endswith(branch_bones)]
-    print(f"{'clip':<26} {'joint mean mm':>13} {'joint max mm':>12} {'worst limb deg':>14}")
-    for name in list_clips():
-        clip = load_clip(name, fps=fps)
-        joints = anny_joint_positions(clip)
-        mean_mm, max_mm, _ = joint_errors_mm(joints, clip.source_joints)
-        worst_bone = float(bone_angle_errors_deg(joints, clip.source_joints)[limbs].max())
-        print(f"{name:<26} {mean_mm:>13.1f} {max_mm:>12.1f} {worst_bone:>14.1f}")
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="cha motion", description="real motion clips retargeted to SMPL-X")
-    commands = parser.add_subparsers(dest="command", required=True)
-    listing = commands.add_parser("list", help="list clips with duration, frames and peak joint speed")
-    listing.add_argument("--fps", type=float, default=OUTPUT_FPS, help="output frame rate (Hz)")
-    errors = commands.add_parser("errors", help="retargeting error of every clip on the default anny body")
-    errors.add_argument("--fps", type=float, default=OUTPUT_FPS, help="output frame rate (Hz)")
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    if args.command == "list":
-        summaries = summarize_clips(args.fps)
-        if not summaries:
-            print("no clips found", file=sys.stderr)
-            return 1
-        print(f"{'clip':<26} {'duration s':>10} {'frames':>7} {'peak m/s':>9} {'load ms':>8}")
-        for summary in summaries:
-            print(f"{summary.name:<26} {summary.duration_s:>10.2f} {summary.frames:>7d} "
-                  f"{summary.peak_speed_m_s:>9.2f} {summary.load_ms:>8.1f}")
-    if args.command == "errors":
-        print_retarget_errors(args.fps)
-    if not CMU_DIRECTORY.is_dir():
-        print(f"(CMU clips skipped: {CMU_DIRECTORY} is absent)", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -19,6 +19,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
+from cha_core.config import setting
 from cha_core.physics.checks import check_finite
 
 
@@ -27,10 +28,11 @@ class ExtractionConfig:
     """resolution: cells per axis of the finest grid; coarse: of the first grid (resolution =
     coarse * 2^k); band: refinement band in coarse-cell diagonals; chunk: points per SDF call."""
 
-    resolution: int = 128
-    coarse: int = 32
-    band: float = 1.5
-    chunk: int = 16384
+    resolution: int = setting(128, "finest marching-cubes grid, cells per axis (coarse * 2^k; lower: faster, "
+                                   "coarser)")
+    coarse: int = setting(32, "first grid of the coarse-to-fine evaluation, cells per axis")
+    band: float = setting(1.5, "refinement band around the surface, coarse-cell diagonals")
+    chunk: int = setting(16384, "query points per SDF call")
 
     def validate(self) -> None:
         ratio = self.resolution / self.coarse if self.coarse > 0 else 0

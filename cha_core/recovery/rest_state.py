@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pymeshlab
@@ -57,6 +57,7 @@ from cha_core.physics.smoothness import normal_smoothness_energy
 from cha_core.physics.solver import HessianPattern
 from cha_core.physics.strain import strain_energy
 from cha_core.physics.topology import ClothTopology
+from cha_core.config import setting
 
 
 @dataclass(frozen=True)
@@ -84,24 +85,26 @@ class RecoveryConfig:
         length) and min_component_faces are its knobs.
     """
 
-    material: str | Material = "cotton"
-    bending_scale: float = 1.0
-    membrane_scale: float = 1.0
-    smoothness_weight: float = 1e-6
-    collision_margin: float = DEFAULT_COLLISION_MARGIN_M
-    collision_stiffness: float = DEFAULT_COLLISION_STIFFNESS
-    friction_stiffness: float = 1e5
-    friction_distance: float = 0.01
-    gravity: tuple[float, float, float] = STANDARD_GRAVITY
-    max_iterations: int = 60
-    damping_time: float = 0.5
-    max_step: float = 0.005
-    tolerance: float = 0.05
-    energy_rtol: float = 1e-5
-    clean: bool = True
-    merge_distance: float = 1e-6
-    short_edge_fraction: float = 0.1
-    min_component_faces: int = 20
+    material: str | Material = setting("cotton", "cloth preset (cha_core.garments MATERIAL_PRESETS) or Material")
+    bending_scale: float = setting(1.0, "multiplier on the material's bending stiffness")
+    membrane_scale: float = setting(1.0, "multiplier on the material's Lamé parameters (keeps the reconstructed "
+                                         "size; 0: Eq. 9's terms only)")
+    smoothness_weight: float = setting(1e-6, "weight of Eq. 13's normal smoothness, J")
+    collision_margin: float = setting(DEFAULT_COLLISION_MARGIN_M, "body hinge margin (Eq. 12), m")
+    collision_stiffness: float = setting(DEFAULT_COLLISION_STIFFNESS, "body hinge stiffness (Eq. 12), J/m³")
+    friction_stiffness: float = setting(1e5, "static friction stiffness, 1/s² (0: frictionless)")
+    friction_distance: float = setting(0.01, "body distance within which static friction acts, m")
+    gravity: tuple[float, float, float] = setting(STANDARD_GRAVITY, "gravity in the canonical frame, m/s²")
+    max_iterations: int = setting(30, "projected-Newton iterations (20 already remove as much wrinkle excess as "
+                                      "60 in `cha bench cloth --part recovery`)")
+    damping_time: float = setting(0.5, "proximal step length τ: M/τ² on the Newton matrix's diagonal, s")
+    max_step: float = setting(0.005, "largest vertex move of one Newton step, m")
+    tolerance: float = setting(0.05, "residual acceleration that counts as static, m/s²")
+    energy_rtol: float = setting(1e-5, "... or the last step's relative energy decrease below which it stops")
+    clean: bool = setting(True, "run clean_mesh on the reconstructed garment first")
+    merge_distance: float = setting(1e-6, "clean_mesh: vertices closer than this merge, m")
+    short_edge_fraction: float = setting(0.1, "clean_mesh: edges shorter than this fraction of the median collapse")
+    min_component_faces: int = setting(20, "clean_mesh: pieces with fewer faces are dropped")
 
     def validate(self) -> None:
         resolve_material(self.material)
@@ -410,9 +413,11 @@ class AvatarRecoveryConfig:
         several times faster, and the recovery then also evens out the collapsed triangles.
     """
 
-    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
-    target_vertex_count: int = 3000
-    remesh_first: bool = True
+    recovery: RecoveryConfig = setting(factory=RecoveryConfig, description="static recovery of each garment")
+    target_vertex_count: int = setting(3000, "garments with more vertices are edge-collapsed to this many (0: keep; "
+                                             "the dynamics stage costs ~20 ms per frame per 2k garment vertices)")
+    remesh_first: bool = setting(True, "collapse before the recovery (faster) instead of after it (the paper's "
+                                       "order)")
 
     def validate(self) -> None:
         self.recovery.validate()

@@ -7,19 +7,20 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from cha_core.config import setting
 from cha_core.selection.coverage import TWO_PI, choose_covering, circular_gaps
 from cha_core.selection.yaw import view_name, wrap_angle
 
 
 @dataclass
 class SelectorConfig:
-    """Parameters of KeyframeSelector (angles in degrees, as in config/frame_selector.yaml)."""
+    """Parameters of KeyframeSelector (angles in degrees; the frame_selector node's parameters)."""
 
-    num_keyframes: int = 5
-    min_confidence: float = 0.5
-    dedupe_tolerance_deg: float = 4.0
-    coverage_tolerance_deg: float = 10.0
-    max_frames: int = 900
+    num_keyframes: int = setting(5, "frames to select (N)")
+    min_confidence: float = setting(0.5, "frames below this confidence are ignored")
+    dedupe_tolerance_deg: float = setting(4.0, "frames closer in yaw than this keep only the best one, deg")
+    coverage_tolerance_deg: float = setting(10.0, "ready when the largest yaw gap <= 360/N + this, deg")
+    max_frames: int = setting(900, "ready after this many paired frames anyway")
 
     def validate(self) -> None:
         if self.num_keyframes < 1:

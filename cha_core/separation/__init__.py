@@ -11,7 +11,8 @@ from cha_core.separation.classify import (ClassifyConfig, GarmentRegion, Keyfram
                                           garment_regions, label_vertices, one_hot_probabilities,
                                           pose_into_keyframes, skin_canonical_mesh, vertex_class_scores)
 from cha_core.separation.inner_body import InnerBodyConfig, build_inner_body
-from cha_core.separation.segmentation import Segmenter, SegmentationNet, SegmentationNetConfig
+from cha_core.separation.seg_model import SegmentationNet, SegmentationNetConfig
+from cha_core.separation.segmentation import Segmenter
 from cha_core.separation.separate import (Keyframe, SeparationConfig, SeparationResult, garment_type_of,
                                           keyframes_from_arrays, separate_clothing)
 

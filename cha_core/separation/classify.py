@@ -29,6 +29,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from cha_core.config import setting
 from cha_core.avatar.model import Avatar, MeshData, check_triangle_mesh
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.drive.poser import AvatarPoser
@@ -55,12 +56,13 @@ class ClassifyConfig:
         vertices vote for loses its classes (see exclusive_outfit_scores).
     """
 
-    angle_power: float = 1.0
-    min_cosine: float = 0.05
-    depth_tolerance: float = 0.01
-    smoothing_iterations: int = 2
-    min_region_vertices: int = 40
-    exclusive_outfit: bool = True
+    angle_power: float = setting(1.0, "p of the view weight |cos θ|^p in Eq. 8 (0: every visible view alike)")
+    min_cosine: float = setting(0.05, "views with |cos θ| below this give no evidence (grazing silhouettes)")
+    depth_tolerance: float = setting(0.01, "a vertex this far behind the rendered depth still counts as seen, m")
+    smoothing_iterations: int = setting(2, "rounds of 1-ring majority vote")
+    min_region_vertices: int = setting(40, "same-label islands smaller than this merge into their surroundings")
+    exclusive_outfit: bool = setting(True, "a dress and separates exclude each other: the outfit fewer vertices "
+                                           "vote for loses its classes")
 
     def validate(self) -> None:
         if self.angle_power < 0 or not 0 <= self.min_cosine < 1 or self.depth_tolerance < 0:

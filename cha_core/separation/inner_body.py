@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymeshlab
 
+from cha_core.config import setting
 from cha_core.avatar.model import Avatar, MeshData, check_triangle_mesh
 from cha_core.garments import GarmentBody
 from cha_core.garments.geometry import largest_component, vertex_normals
@@ -30,10 +31,10 @@ class InnerBodyConfig:
     depth (body height / 2^depth is the voxel size: depth 8 ~ 7 mm). point_weight: screening
     (higher: the surface interpolates the points more tightly). threads: pymeshlab threads."""
 
-    head_weight: float = 0.5
-    poisson_depth: int = 8
-    point_weight: float = 4.0
-    threads: int = 1
+    head_weight: float = setting(0.5, "head-group skin weight above which a body vertex belongs to the head")
+    poisson_depth: int = setting(8, "octree depth of the inner body's Poisson surface (8: ~7 mm voxels)")
+    point_weight: float = setting(4.0, "Poisson screening (higher: the surface follows the points more tightly)")
+    threads: int = setting(1, "pymeshlab threads")
 
     def validate(self) -> None:
         if not 0.0 < self.head_weight < 1.0 or not 5 <= self.poisson_depth <= 12:

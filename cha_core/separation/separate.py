@@ -23,10 +23,11 @@ shorts. The type sets the layer (cha_core.garments GARMENT_LAYERS) and the mater
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from cha_core.config import setting
 from cha_core.avatar.model import Avatar, MeshData, check_triangle_mesh
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.separation.classify import (ClassifyConfig, GarmentRegion, KeyframeView, garment_regions, label_vertices,
@@ -69,12 +70,12 @@ class SeparationConfig:
         straps reach 0.15 of the arm, T-shirt sleeves 0.26-0.38, long sleeves 0.77-0.97.
     """
 
-    classify: ClassifyConfig = field(default_factory=ClassifyConfig)
-    inner_body: InnerBodyConfig = field(default_factory=InnerBodyConfig)
-    min_component_faces: int = 20
-    sleeve_arm_fraction: float = 0.2
-    long_sleeve_arm_fraction: float = 0.6
-    long_leg_fraction: float = 0.6
+    classify: ClassifyConfig = setting(factory=ClassifyConfig, description="the joint classification (Eq. 8)")
+    inner_body: InnerBodyConfig = setting(factory=InnerBodyConfig, description="the inner body")
+    min_component_faces: int = setting(20, "garment pieces with fewer faces are dropped")
+    sleeve_arm_fraction: float = setting(0.2, "a top reaching this fraction of the arm has sleeves")
+    long_sleeve_arm_fraction: float = setting(0.6, "... this fraction: long sleeves")
+    long_leg_fraction: float = setting(0.6, "a bottom reaching this fraction of the leg is long")
 
     def validate(self) -> None:
         self.classify.validate()
