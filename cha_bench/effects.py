@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cha_bench.common import REPO_ROOT, Column, format_table, saved_figure, use_repo_anny_cache
 from cha_core.avatar.model import Avatar, GarmentData, MeshData
 from cha_core.effects.analysis import analyze_garments
 from cha_core.effects.cheap import project_out_of_body
@@ -266,12 +267,12 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=8, help="simulated frames per scene (default 8)")
     parser.add_argument("--edge", type=float, default=0.06, help="garment edge length, m (default 0.06)")
-    parser.add_argument("--config", type=Path, default=Path(__file__).resolve().parents[2] / "config" / "effects.yaml")
+    parser.add_argument("--config", type=Path, default=REPO_ROOT / "config" / "effects.yaml")
     parser.add_argument("--out", type=Path, default=Path("out/bench/effects.png"))
     args = parser.parse_args(argv)
     if args.frames < 2:
         parser.error("--frames must be >= 2")
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    use_repo_anny_cache()
     import torch
     from tqdm import tqdm
 
@@ -326,55 +327,47 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _cell(value, digits: int = 2) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
+def saved_percent(row: dict) -> str:
+    return f"{100.0 * (1.0 - row['ms'] / row['ref_ms']) if row['ref_ms'] > 0 else 0.0:.0f}%"
+
+
+EFFECT_COLUMNS = [
+    Column("effect", "effect", width=21, align="<"), Column("scene", "scene", width=29, align="<"),
+    Column("case", "case", width=8, align="<"), Column("planner", "planner", width=8, align="<"),
+    Column("vs full", "compared", width=10, align="<"), Column("full ms", "ref_ms", ".0f", 8),
+    Column("ms", "ms", ".0f", 8), Column("saved", saved_percent, width=6), Column("ε_g mm", "eps_g", ".2f", 7),
+    Column("view ε_g", "view_eps_g", ".2f", 8),
+    Column("layer %", lambda row: None if row["layer"] is None else f"{row['layer']:.1f}/{row['ref_layer']:.1f}",
+           width=11),
+    Column("kept", "kept", ".0f", 5), Column("ε_c %", "body", ".2f", 6), Column("modes", "modes", align="<")]
 
 
 def print_table(rows: list[dict], args) -> None:
     print(f"\nfull = the same scene with the effect forced on; {args.frames} frames at 30 fps, "
           f"garment edge {args.edge} m, CPU ms per frame (the stepper's step: plan + garment updates)")
-    header = (f"{'effect':<21} {'scene':<29} {'case':<8} {'planner':<8} {'vs full':<10} {'full ms':>8} "
-              f"{'ms':>8} {'saved':>6} {'ε_g mm':>7} {'view ε_g':>8} {'layer %':>11} {'kept':>5} {'ε_c %':>6}"
-              "  modes")
-    print(header)
-    print("-" * len(header))
-    for row in rows:
-        saved = 100.0 * (1.0 - row["ms"] / row["ref_ms"]) if row["ref_ms"] > 0 else 0.0
-        layer = "-" if row["layer"] is None else f"{row['layer']:.1f}/{row['ref_layer']:.1f}"
-        print(f"{row['effect']:<21} {row['scene']:<29} {row['case']:<8} {row['planner']:<8} {row['compared']:<10} "
-              f"{row['ref_ms']:>8.0f} {row['ms']:>8.0f} {saved:>5.0f}% {row['eps_g']:>7.2f} "
-              f"{_cell(row['view_eps_g']):>8} {layer:>11} {_cell(row['kept'], 0):>5} {row['body']:>6.2f}"
-              f"  {row['modes']}")
+    print(format_table(EFFECT_COLUMNS, rows))
     print("layer %: compared / full; kept: outer vertices the full run's joint solve kept outside the inner "
           "garment, mean per frame; ε_c: GAPS collision rate of the compared run, last frame")
 
 
 def plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
     labels = [f"{row['effect']}\n{row['scene']} ({row['case']})" for row in rows]
     positions = np.arange(len(rows))
-    figure, (time_axis, error_axis) = plt.subplots(1, 2, figsize=(14, 0.55 * len(rows) + 2), sharey=True)
-    time_axis.barh(positions - 0.2, [row["ref_ms"] for row in rows], 0.4, label="effect on (full)")
-    time_axis.barh(positions + 0.2, [row["ms"] for row in rows], 0.4, label="planned (absent) / forced off (matters)")
-    time_axis.set_xlabel("CPU ms per frame (stepper step)")
-    time_axis.set_yticks(positions, labels, fontsize=7)
-    time_axis.invert_yaxis()
-    time_axis.legend(fontsize=7)
-    colours = ["tab:green" if row["case"] == "absent" else "tab:red" for row in rows]
-    # with a viewer camera the error that counts is the one the viewer sees
-    error_axis.barh(positions, [row["eps_g"] if row["view_eps_g"] is None else row["view_eps_g"] for row in rows],
-                    color=colours)
-    error_axis.set_xlabel("ε_g vs full, mm (in view where a camera is set; green: planner drops it, "
-                          "red: cost of forcing it off)", fontsize=8)
-    figure.suptitle("Scene effects planner: time saved and error cost")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    with saved_figure(path, 1, 2, dpi=110, figsize=(14, 0.55 * len(rows) + 2), sharey=True) as (
+            figure, (time_axis, error_axis)):
+        time_axis.barh(positions - 0.2, [row["ref_ms"] for row in rows], 0.4, label="effect on (full)")
+        time_axis.barh(positions + 0.2, [row["ms"] for row in rows], 0.4, label="planned (absent) / forced off (matters)")
+        time_axis.set_xlabel("CPU ms per frame (stepper step)")
+        time_axis.set_yticks(positions, labels, fontsize=7)
+        time_axis.invert_yaxis()
+        time_axis.legend(fontsize=7)
+        colours = ["tab:green" if row["case"] == "absent" else "tab:red" for row in rows]
+        # with a viewer camera the error that counts is the one the viewer sees
+        error_axis.barh(positions, [row["eps_g"] if row["view_eps_g"] is None else row["view_eps_g"] for row in rows],
+                        color=colours)
+        error_axis.set_xlabel("ε_g vs full, mm (in view where a camera is set; green: planner drops it, "
+                              "red: cost of forcing it off)", fontsize=8)
+        figure.suptitle("Scene effects planner: time saved and error cost")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from cha_bench.common import Column, format_table, saved_figure
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.hps.fitting import landmarks_to_smplx, mpjpe_mm
 from cha_core.metrics.alignment import similarity_align
@@ -122,19 +123,30 @@ def draw_overlay(axis, image: np.ndarray, backend, frame, title: str) -> None:
     axis.axis("off")
 
 
+YAW_COLUMNS = [Column("yaw", "yaw", width=6), Column("det", "det", width=5), Column("MPJPE", "mpjpe", ".1f", 7),
+               Column("PA-MPJPE", "pa_mpjpe", ".1f", 9), Column("map MPJPE", "mapped_mpjpe", ".1f", 10),
+               Column("map PA", "mapped_pa", ".1f", 7), Column("PCK50", "pck", ".2f", 6),
+               Column("yaw err", lambda row: None if row["yaw_error"] is None else f"{row['yaw_error']:.1f}°", width=8),
+               Column("transl", "transl_error", ".0f", 7)]
+
+
+def yaw_summary(label: str, found: list[dict], detected: str) -> dict:
+    """One YAW_COLUMNS row: means over the frames where a person was found (median |yaw error|)."""
+    if not found:
+        return {"yaw": label, "det": "0", "yaw_error": None}
+    return {"yaw": label, "det": detected, "yaw_error": float(np.median([row["yaw_error"] for row in found])),
+            **{key: float(np.mean([row[key] for row in found]))
+               for key in ("mpjpe", "pa_mpjpe", "mapped_mpjpe", "mapped_pa", "pck", "transl_error")}}
+
+
 def run_photo(backend, image: np.ndarray, path: Path, title: str):
     """Fit one photo (static image mode semantics: a fresh full fit) and save the overlay PNG."""
-    import matplotlib.pyplot as plt
-
     backend.reset()
     frame = backend.estimate(image)
-    figure, axis = plt.subplots(figsize=(7, 7 * image.shape[0] / image.shape[1]))
     label = "no person detected" if frame is None else (
         f"{title}: fit rms {frame.fit.rms_mm:.0f} mm, detect {frame.detect_ms:.0f} ms, fit {frame.fit_ms:.1f} ms")
-    draw_overlay(axis, image, backend, frame, label)
-    figure.tight_layout()
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
+    with saved_figure(path, dpi=130, figsize=(7, 7 * image.shape[0] / image.shape[1])) as (_, axis):
+        draw_overlay(axis, image, backend, frame, label)
     return frame
 
 
@@ -150,9 +162,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames < 1 or args.stride < 1:
         parser.error("--frames and --stride must be >= 1")
 
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from tqdm import tqdm
 
     from cha_core.motion.library import load_clip
@@ -197,26 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nMediaPipe HPS ({args.model}) on {len(rows)} rendered frames "
           f"({len(args.clips)} clips x {len(args.yaws)} yaws x {args.frames}), anny body without garments")
     print(f"detection rate: {len(detected)}/{len(rows)} = {len(detected) / max(len(rows), 1):.0%}")
-    header = f"{'yaw':>6} {'det':>5} {'MPJPE':>7} {'PA-MPJPE':>9} {'map MPJPE':>10} {'map PA':>7} " \
-             f"{'PCK50':>6} {'yaw err':>8} {'transl':>7}"
-    print(header)
-    per_yaw = {}
-    for yaw in args.yaws:
-        subset = [row for row in rows if row["yaw"] == yaw]
-        found = [row for row in subset if row["detected"]]
-        per_yaw[yaw] = found
-        if not found:
-            print(f"{yaw:>6.0f} {0:>5} {'-':>7}")
-            continue
-        mean = lambda key: float(np.mean([row[key] for row in found]))
-        print(f"{yaw:>6.0f} {len(found):>2}/{len(subset):<2} {mean('mpjpe'):>7.1f} {mean('pa_mpjpe'):>9.1f} "
-              f"{mean('mapped_mpjpe'):>10.1f} {mean('mapped_pa'):>7.1f} {mean('pck'):>6.2f} "
-              f"{np.median([row['yaw_error'] for row in found]):>7.1f}° {mean('transl_error'):>6.0f}")
+    per_yaw = {yaw: [row for row in rows if row["yaw"] == yaw and row["detected"]] for yaw in args.yaws}
+    summary = [yaw_summary(f"{yaw:.0f}", per_yaw[yaw],
+                           f"{len(per_yaw[yaw]):>2}/{sum(row['yaw'] == yaw for row in rows):<2}") for yaw in args.yaws]
     if detected:
-        mean = lambda key, rows_=detected: float(np.mean([row[key] for row in rows_]))
-        print(f"{'all':>6} {len(detected):>5} {mean('mpjpe'):>7.1f} {mean('pa_mpjpe'):>9.1f} "
-              f"{mean('mapped_mpjpe'):>10.1f} {mean('mapped_pa'):>7.1f} {mean('pck'):>6.2f} "
-              f"{np.median([row['yaw_error'] for row in detected]):>7.1f}° {mean('transl_error'):>6.0f}")
+        summary.append(yaw_summary("all", detected, str(len(detected))))
+    print(format_table(YAW_COLUMNS, summary, rule=False))
+    if detected:
         full = [row for row in detected if row["full"]]
         warm = [row for row in detected if not row["full"]]
         print("MPJPE/PA-MPJPE mm (pelvis-aligned / Procrustes); 'map' = landmark->SMPL-X table without fit; "
@@ -225,22 +221,19 @@ def main(argv: list[str] | None = None) -> int:
               f"full fit {np.median([row['fit_ms'] for row in full]) if full else float('nan'):.1f} ({len(full)}), "
               f"warm fit {np.median([row['fit_ms'] for row in warm]) if warm else float('nan'):.1f} ({len(warm)})")
 
-    figure, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    yaws = [yaw for yaw in args.yaws if per_yaw[yaw]]
-    for key, label in (("mpjpe", "MPJPE"), ("pa_mpjpe", "PA-MPJPE"), ("mapped_pa", "landmarks PA")):
-        axes[0].plot(yaws, [np.mean([row[key] for row in per_yaw[yaw]]) for yaw in yaws], "o-", label=label)
-    axes[0].set_xlabel("camera yaw (deg)")
-    axes[0].set_ylabel("mm")
-    axes[0].set_title(f"MediaPipe HPS on renders, detection {len(detected)}/{len(rows)}")
-    axes[0].legend()
-    axes[0].grid(alpha=0.3)
-    if example is not None:
-        draw_overlay(axes[1], example[0], backend, example[1], "rendered frame, yaw 45°: fitted body")
-    else:
-        axes[1].axis("off")
-    figure.tight_layout()
-    figure.savefig(args.out / "hps.png", dpi=120)
-    plt.close(figure)
+    with saved_figure(args.out / "hps.png", 1, 2, dpi=120, figsize=(11, 4.5)) as (_, axes):
+        yaws = [yaw for yaw in args.yaws if per_yaw[yaw]]
+        for key, label in (("mpjpe", "MPJPE"), ("pa_mpjpe", "PA-MPJPE"), ("mapped_pa", "landmarks PA")):
+            axes[0].plot(yaws, [np.mean([row[key] for row in per_yaw[yaw]]) for yaw in yaws], "o-", label=label)
+        axes[0].set_xlabel("camera yaw (deg)")
+        axes[0].set_ylabel("mm")
+        axes[0].set_title(f"MediaPipe HPS on renders, detection {len(detected)}/{len(rows)}")
+        axes[0].legend()
+        axes[0].grid(alpha=0.3)
+        if example is not None:
+            draw_overlay(axes[1], example[0], backend, example[1], "rendered frame, yaw 45°: fitted body")
+        else:
+            axes[1].axis("off")
     print(f"wrote {args.out / 'hps.png'}")
 
     photos = []

@@ -13,15 +13,13 @@ from pathlib import Path
 
 import yaml
 
+from cha_bench.common import REPO_ROOT, Column, format_table, saved_figure
 from cha_ros import launcher
 from cha_ros.latency import analyse_session
 
-REPO = Path(__file__).resolve().parent.parent
-
-
 def live_graph(seconds: float, out: Path) -> dict:
     """The demo graph with its bag player turned into a looping, restamping live source."""
-    graph = yaml.safe_load((REPO / "config/graph_saved_avatar.yaml").read_text())
+    graph = yaml.safe_load((REPO_ROOT / "config/graph_saved_avatar.yaml").read_text())
     nodes = []
     for node in graph["nodes"]:
         if node["name"] == "hps" and node.get("when") == "camera":
@@ -30,7 +28,7 @@ def live_graph(seconds: float, out: Path) -> dict:
         if node.get("when") == "bag":
             node["when"] = "always"
         if node["name"] == "bag_player":
-            node["params"].update(bag=str(REPO / "bags/demo"), loop=True, restamp=True, publish_clock=False,
+            node["params"].update(bag=str(REPO_ROOT / "bags/demo"), loop=True, restamp=True, publish_clock=False,
                                   duration_s=seconds)
         if node["name"] == "recorder":
             node["params"]["output"] = str(out / "latency_session")
@@ -66,27 +64,20 @@ def serialization_costs(session: Path, repeats: int = 50) -> list[tuple[str, int
 
 
 def plot(report, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axes = plt.subplots(1, 2, figsize=(12, 4))
-    for name, values in report.stages.items():
-        axes[0].plot(values, label=name, linewidth=0.8)
-        axes[1].hist(values, bins=50, histtype="step", label=name)
-    axes[0].set(xlabel="frame", ylabel="ms", title="latency per frame")
-    axes[1].set(xlabel="ms", ylabel="frames", title="latency distribution")
-    for axis in axes:
-        axis.legend()
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
+    with saved_figure(path, 1, 2, dpi=120, figsize=(12, 4)) as (_, axes):
+        for name, values in report.stages.items():
+            axes[0].plot(values, label=name, linewidth=0.8)
+            axes[1].hist(values, bins=50, histtype="step", label=name)
+        axes[0].set(xlabel="frame", ylabel="ms", title="latency per frame")
+        axes[1].set(xlabel="ms", ylabel="frames", title="latency distribution")
+        for axis in axes:
+            axis.legend()
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cha bench latency", description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="duration of the live input")
-    parser.add_argument("--out", type=Path, default=REPO / "out/bench")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     session = args.out / "latency_session"
@@ -102,9 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nlive input: bags/demo looped at 30 Hz for {args.seconds:.0f} s "
           f"({time.strftime('%Y-%m-%d')}, {Path('/proc/cpuinfo').read_text().count('processor')} cores)")
     print(report.table())
-    print(f"\n{'message type':<34} {'bytes':>9} {'serialize ms':>13} {'deserialize ms':>15}")
-    for type_name, size, serialize_ms, deserialize_ms in serialization_costs(session):
-        print(f"{type_name:<34} {size:>9} {serialize_ms:>13.3f} {deserialize_ms:>15.3f}")
+    print("\n" + format_table([Column("message type", 0, width=34, align="<"), Column("bytes", 1, "d", 9),
+                               Column("serialize ms", 2, ".3f", 13), Column("deserialize ms", 3, ".3f", 15)],
+                              serialization_costs(session), rule=False))
     plot(report, args.out / "latency.png")
     print(f"\nplot: {args.out / 'latency.png'}")
     return 0

@@ -34,7 +34,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -45,11 +44,11 @@ import pymeshlab
 import torch
 import trimesh
 
+from cha_bench.common import SAMBA_DIR, Column, format_table, missing_data, saved_figure, use_repo_anny_cache
 from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges
 from cha_core.recovery.rest_state import RecoveryConfig, RecoveryResult, recover_rest_state
 from cha_core.garments.geometry import largest_component, smooth_field, triangle_quality, vertex_normals
 
-SAMBA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "vlasic_samba"
 UP = np.array([0.0, 1.0, 0.0])
 HANGING_TYPES = ("skirt", "dress")
 """make_garment's lofted skirts keep their ease at the waist, so nothing on the body holds them up
@@ -167,7 +166,7 @@ def samba_dress(frame: int, crop: tuple[float, float], radius: float, inner_offs
     the same crop widened by inner_margin of the height at both ends (so the dress's rims lie
     well inside its extent), Laplacian-smoothed (`smoothing` iterations) and moved
     `inner_offset` m inwards along its normals."""
-    mesh = trimesh.load(SAMBA / f"mesh_{frame:04d}.obj", process=False)
+    mesh = trimesh.load(SAMBA_DIR / f"mesh_{frame:04d}.obj", process=False)
     vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
 
     def crop_faces(low_fraction: float, high_fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -225,36 +224,38 @@ def _decimation_rows(name: str, vertices: np.ndarray, faces: np.ndarray, budgets
     return rows
 
 
-def _print_table(title: str, header: list[str], rows: list[list]) -> None:
-    print(f"\n{title}")
-    cells = [[f"{value:.2f}" if isinstance(value, float) else str(value) for value in row] for row in rows]
-    widths = [max(len(h), *(len(row[i]) for row in cells)) for i, h in enumerate(header)]
-    print("  ".join(h.rjust(w) for h, w in zip(header, widths)))
-    for row in cells:
-        print("  ".join(c.rjust(w) for c, w in zip(row, widths)))
+def _columns(*specs: tuple[str, str]) -> list[Column]:
+    """Columns of list rows, one (header, number format) each, in row order."""
+    return [Column(header, index, number) for index, (header, number) in enumerate(specs)]
+
+
+SYNTHETIC_COLUMNS = _columns(("garment", ""), ("V", "d"), ("E rest", ".2f"), ("E wrinkled", ".2f"),
+                             ("E recovered", ".2f"), ("excess removed %", ".2f"), ("wrinkled-tmpl", ".2f"),
+                             ("recovered-tmpl", ".2f"), ("recovered-rest", ".2f"), ("min sd mm", ".2f"),
+                             ("its", "d"), ("ms", ".2f"))
+SAMBA_COLUMNS = _columns(("frame", "d"), ("V", "d"), ("E before", ".2f"), ("E after", ".2f"), ("removed %", ".2f"),
+                         ("min sd before mm", ".2f"), ("min sd after mm", ".2f"), ("its", "d"), ("ms", ".2f"))
+DECIMATION_COLUMNS = _columns(("mesh", ""), ("budget", "d"), ("method", ""), ("V", "d"), ("Hausdorff", ".2f"),
+                              ("mean", ".2f"), ("edge CV", ".2f"), ("min angle", ".2f"), ("ms", ".2f"),
+                              ("cpu ms", ".2f"))
+
+
+def _print_table(title: str, columns: list[Column], rows: list[list]) -> None:
+    print("\n" + format_table(columns, rows, title, rule=False, separator="  "))
 
 
 def _plot(decimation_rows: list[list], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     meshes = list(dict.fromkeys(row[0] for row in decimation_rows))
-    figure, axes = plt.subplots(2, len(meshes), figsize=(5 * len(meshes), 8), squeeze=False)
-    for column, mesh in enumerate(meshes):
-        for label in dict.fromkeys(row[2] for row in decimation_rows):
-            rows = [row for row in decimation_rows if row[0] == mesh and row[2] == label]
-            counts = [row[3] for row in rows]
-            axes[0, column].plot(counts, [row[4] for row in rows], "o-", label=label)
-            axes[1, column].plot(counts, [row[9] for row in rows], "o-", label=label)
-        axes[0, column].set(title=f"{mesh}: Hausdorff error", xlabel="vertices", ylabel="mm", xscale="log")
-        axes[1, column].set(title=f"{mesh}: CPU time", xlabel="vertices", ylabel="ms", xscale="log", yscale="log")
-        axes[0, column].legend()
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
+    with saved_figure(path, 2, len(meshes), dpi=100, figsize=(5 * len(meshes), 8), squeeze=False) as (figure, axes):
+        for column, mesh in enumerate(meshes):
+            for label in dict.fromkeys(row[2] for row in decimation_rows):
+                rows = [row for row in decimation_rows if row[0] == mesh and row[2] == label]
+                counts = [row[3] for row in rows]
+                axes[0, column].plot(counts, [row[4] for row in rows], "o-", label=label)
+                axes[1, column].plot(counts, [row[9] for row in rows], "o-", label=label)
+            axes[0, column].set(title=f"{mesh}: Hausdorff error", xlabel="vertices", ylabel="mm", xscale="log")
+            axes[1, column].set(title=f"{mesh}: CPU time", xlabel="vertices", ylabel="ms", xscale="log", yscale="log")
+            axes[0, column].legend()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -276,30 +277,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip", nargs="*", default=[], choices=["synthetic", "samba", "decimation"])
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    use_repo_anny_cache()
     config = RecoveryConfig()
 
     if "synthetic" not in args.skip:
         rows, sweep_rows = _synthetic_rows(args.garments, args.vertices, config, args.sweep)
         _print_table("Static recovery of synthetic wrinkles (mean anny body, cotton; energies mJ, distances mm)",
-                     ["garment", "V", "E rest", "E wrinkled", "E recovered", "excess removed %",
-                      "wrinkled-tmpl", "recovered-tmpl", "recovered-rest", "min sd mm", "its", "ms"],
-                     rows + sweep_rows)
+                     SYNTHETIC_COLUMNS, rows + sweep_rows)
     if "samba" not in args.skip:
-        if SAMBA.is_dir():
+        if SAMBA_DIR.is_dir():
             rows = _samba_rows(args.frames, tuple(args.crop), args.radius, args.inner_offset, config)
             _print_table(f"Static recovery of the Vlasic samba dress (crop {args.crop[0]:.2f}-{args.crop[1]:.2f} "
                          f"of the height; stand-in body {args.inner_offset * 1e3:.0f} mm inside; energies mJ)",
-                         ["frame", "V", "E before", "E after", "removed %", "min sd before mm",
-                          "min sd after mm", "its", "ms"], rows)
+                         SAMBA_COLUMNS, rows)
         else:
-            print(f"\nsamba data not found at {SAMBA}: real-dress recovery skipped")
+            print("\n" + missing_data(SAMBA_DIR, "real-dress recovery (Vlasic samba)"))
     if "decimation" not in args.skip:
         decimation_rows = []
-        if SAMBA.is_dir():
-            scan = trimesh.load(SAMBA / "mesh_0000.obj", process=False)
+        if SAMBA_DIR.is_dir():
+            scan = trimesh.load(SAMBA_DIR / "mesh_0000.obj", process=False)
             decimation_rows += _decimation_rows("samba scan", np.asarray(scan.vertices, np.float64),
                                                 np.asarray(scan.faces, np.int64), args.budgets, args.samples)
+        else:
+            print("\n" + missing_data(SAMBA_DIR, "edge collapse on the samba scan"))
         from cha_core.avatar.body_avatar import make_body_avatar
         from cha_core.garments import make_garment
 
@@ -307,8 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         decimation_rows += _decimation_rows("tshirt", shirt.vertices.astype(np.float64), shirt.faces,
                                             [b for b in args.budgets if b < len(shirt.vertices)], args.samples)
         _print_table("Edge collapse (C = L x K) vs quadric decimation (distances mm to the input surface)",
-                     ["mesh", "budget", "method", "V", "Hausdorff", "mean", "edge CV", "min angle", "ms",
-                      "cpu ms"], decimation_rows)
+                     DECIMATION_COLUMNS, decimation_rows)
         _plot(decimation_rows, args.out)
         print(f"\nwrote {args.out}")
     return 0

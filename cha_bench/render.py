@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cha_bench.common import Column, format_table, saved_figure
 from cha_core.render.appearance import AppearanceSampler
 from cha_core.render.camera import orbit_camera
 from cha_core.render.renderer import CHANNELS, Renderer
@@ -83,9 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames < 1:
         parser.error("--frames must be >= 1")
 
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from tqdm import tqdm
 
     meshes = anny_scene()
@@ -102,34 +100,28 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nrenderer: {info['GL_RENDERER']} ({info['GL_VERSION']}), {os.cpu_count()} CPUs, "
           f"load average {load:.1f}, scene {triangles} triangles")
     print("median ms per frame, wall / CPU")
-    header = f"{'channels':<22}" + "".join(f"{f'{r}²':>16}" for r in RESOLUTIONS)
-    print(header)
-    print("-" * len(header))
-    for name, row in results.items():
-        print(f"{name:<22}" + "".join(f"{f'{row[r][0]:.1f} / {row[r][1]:.1f}':>16}" for r in RESOLUTIONS))
+    print(format_table([Column("channels", 0, width=22, align="<")]
+                       + [Column(f"{r}²", lambda item, r=r: f"{item[1][r][0]:.1f} / {item[1][r][1]:.1f}", width=15)
+                          for r in RESOLUTIONS], results.items()))
     all_wall, all_cpu = results["all"][512]
     verdict = "meets" if all_wall <= TARGET_MS_512 else "misses"
     print(f"\nall channels at 512²: {all_wall:.1f} ms wall, {all_cpu:.1f} ms CPU "
           f"(wall {verdict} the {TARGET_MS_512:.0f} ms target)")
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    figure, axis = plt.subplots(figsize=(8, 4.5))
-    width = 0.8 / len(CHANNEL_SETS)
-    positions = np.arange(len(RESOLUTIONS))
-    for index, (name, row) in enumerate(results.items()):
-        offsets = positions + (index - (len(CHANNEL_SETS) - 1) / 2) * width
-        axis.bar(offsets, [row[r][0] for r in RESOLUTIONS], width, label=f"{name} (wall)")
-        axis.scatter(offsets, [row[r][1] for r in RESOLUTIONS], color="black", marker="_", s=80, zorder=3)
-    axis.scatter([], [], color="black", marker="_", s=80, label="CPU time")
-    axis.axhline(TARGET_MS_512, color="black", linestyle="--", linewidth=1, label="50 ms target (512²)")
-    axis.set_xticks(positions, [f"{r}²" for r in RESOLUTIONS])
-    axis.set_ylabel("ms per frame (median)")
-    axis.set_title(f"CHA renderer, {info['GL_RENDERER'].split(' (')[0]}, {triangles} triangles, "
-                   f"load {load:.1f}")
-    axis.legend(fontsize=8)
-    figure.tight_layout()
-    figure.savefig(args.out, dpi=120)
-    plt.close(figure)
+    with saved_figure(args.out, dpi=120, figsize=(8, 4.5)) as (_, axis):
+        width = 0.8 / len(CHANNEL_SETS)
+        positions = np.arange(len(RESOLUTIONS))
+        for index, (name, row) in enumerate(results.items()):
+            offsets = positions + (index - (len(CHANNEL_SETS) - 1) / 2) * width
+            axis.bar(offsets, [row[r][0] for r in RESOLUTIONS], width, label=f"{name} (wall)")
+            axis.scatter(offsets, [row[r][1] for r in RESOLUTIONS], color="black", marker="_", s=80, zorder=3)
+        axis.scatter([], [], color="black", marker="_", s=80, label="CPU time")
+        axis.axhline(TARGET_MS_512, color="black", linestyle="--", linewidth=1, label="50 ms target (512²)")
+        axis.set_xticks(positions, [f"{r}²" for r in RESOLUTIONS])
+        axis.set_ylabel("ms per frame (median)")
+        axis.set_title(f"CHA renderer, {info['GL_RENDERER'].split(' (')[0]}, {triangles} triangles, "
+                       f"load {load:.1f}")
+        axis.legend(fontsize=8)
     print(f"plot: {args.out}")
     return 0
 

@@ -20,7 +20,6 @@ mesh's silhouette is exact. "2D network" is the network's own per-pixel score on
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from cha_bench.common import Column, format_table, saved_figure, use_repo_anny_cache
 from cha_core.separation.classify import (ClassifyConfig, KeyframeView, label_vertices, one_hot_probabilities,
                                           pose_into_keyframes, vertex_class_scores)
 from cha_core.separation.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, Segmenter, confusion_matrix, projected_box,
@@ -172,37 +172,42 @@ def run_bench(subjects: int, poses: int, views: int, resolution: int, keyframe_c
     return rows, network_scores, outfits
 
 
+def _percent(scores: str, key: str):
+    return lambda row: f"{100 * getattr(row, scores)[key]:.1f}%"
+
+
+ROW_COLUMNS = [Column("label maps", "source", width=13, align="<"), Column("K", "keyframes", "d", 2),
+               Column("cleanup", lambda row: "yes" if row.cleanup else "no", width=7),
+               Column("mirror", lambda row: "yes" if row.mirror else "no", width=6),
+               Column("mIoU all", _percent("all_scores", "miou"), width=8),
+               Column("mAcc all", _percent("all_scores", "macc"), width=8),
+               Column("mIoU held", _percent("held_out_scores", "miou"), width=9),
+               Column("mAcc held", _percent("held_out_scores", "macc"), width=9),
+               Column("segment ms", "segment_ms", ".0f", 10), Column("classify ms", "classify_ms", ".0f", 11)]
+
+
 def plot_rows(rows: list[Row], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure, (accuracy_axis, time_axis) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for source, colour in (("network", "C0"), ("ground truth", "C2")):
-        chosen = [row for row in rows if row.source == source and row.cleanup and not row.mirror]
-        counts = [row.keyframes for row in chosen]
-        accuracy_axis.plot(counts, [100 * row.all_scores["miou"] for row in chosen], "o-", color=colour,
-                           label=f"{source} maps: mIoU")
-        accuracy_axis.plot(counts, [100 * row.all_scores["macc"] for row in chosen], "s--", color=colour,
-                           label=f"{source} maps: mAcc")
-        if source == "network":
-            time_axis.plot(counts, [row.segment_ms + row.classify_ms for row in chosen], "o-", color=colour,
-                           label="segment + classify")
-            time_axis.plot(counts, [row.classify_ms for row in chosen], "s--", color="C1", label="classify (Eq. 8)")
-    accuracy_axis.axhline(81, color="0.5", linestyle=":", label="goal mIoU 81 %")
-    accuracy_axis.axhline(87, color="0.7", linestyle=":", label="goal mAcc 87 %")
-    accuracy_axis.set_xlabel("keyframes")
-    accuracy_axis.set_ylabel("% (labels projected into all frames)")
-    accuracy_axis.legend(fontsize=8)
-    time_axis.set_xlabel("keyframes")
-    time_axis.set_ylabel("ms per subject")
-    time_axis.legend(fontsize=8)
-    figure.suptitle("garment labels from keyframes (Table V analogue)")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    with saved_figure(path, 1, 2, dpi=110, figsize=(11, 4.2)) as (figure, (accuracy_axis, time_axis)):
+        for source, colour in (("network", "C0"), ("ground truth", "C2")):
+            chosen = [row for row in rows if row.source == source and row.cleanup and not row.mirror]
+            counts = [row.keyframes for row in chosen]
+            accuracy_axis.plot(counts, [100 * row.all_scores["miou"] for row in chosen], "o-", color=colour,
+                               label=f"{source} maps: mIoU")
+            accuracy_axis.plot(counts, [100 * row.all_scores["macc"] for row in chosen], "s--", color=colour,
+                               label=f"{source} maps: mAcc")
+            if source == "network":
+                time_axis.plot(counts, [row.segment_ms + row.classify_ms for row in chosen], "o-", color=colour,
+                               label="segment + classify")
+                time_axis.plot(counts, [row.classify_ms for row in chosen], "s--", color="C1", label="classify (Eq. 8)")
+        accuracy_axis.axhline(81, color="0.5", linestyle=":", label="goal mIoU 81 %")
+        accuracy_axis.axhline(87, color="0.7", linestyle=":", label="goal mAcc 87 %")
+        accuracy_axis.set_xlabel("keyframes")
+        accuracy_axis.set_ylabel("% (labels projected into all frames)")
+        accuracy_axis.legend(fontsize=8)
+        time_axis.set_xlabel("keyframes")
+        time_axis.set_ylabel("ms per subject")
+        time_axis.legend(fontsize=8)
+        figure.suptitle("garment labels from keyframes (Table V analogue)")
     return path
 
 
@@ -223,7 +228,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    use_repo_anny_cache()
     import torch
 
     torch.set_num_threads(max(1, args.threads))
@@ -237,14 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = (args.poses + 1) * args.views
     print(f"{args.subjects} held-out subjects ({', '.join(outfits)}), {frames} frames each "
           f"({args.poses + 1} poses x {args.views} views, {args.resolution}²); mIoU / mAcc over foreground classes")
-    print(f"{'label maps':<13} {'K':>2} {'cleanup':>7} {'mirror':>6}  {'mIoU all':>8} {'mAcc all':>8}  {'mIoU held':>9} "
-          f"{'mAcc held':>9}  {'segment ms':>10} {'classify ms':>11}")
-    for row in rows:
-        print(f"{row.source:<13} {row.keyframes:>2} {'yes' if row.cleanup else 'no':>7} "
-              f"{'yes' if row.mirror else 'no':>6}  "
-              f"{100 * row.all_scores['miou']:>7.1f}% {100 * row.all_scores['macc']:>7.1f}%  "
-              f"{100 * row.held_out_scores['miou']:>8.1f}% {100 * row.held_out_scores['macc']:>8.1f}%  "
-              f"{row.segment_ms:>10.0f} {row.classify_ms:>11.0f}")
+    print(format_table(ROW_COLUMNS, rows, rule=False))
     print(f"2D network alone (every frame, full image): mIoU {100 * network['miou']:.1f} %, "
           f"mAcc {100 * network['macc']:.1f} %, {network['ms_per_image']:.0f} ms per image")
     print("per class IoU  " + "  ".join(f"{name} {100 * value:.0f}" for name, value in

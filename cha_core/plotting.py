@@ -1,5 +1,5 @@
-"""Shared pieces of the training-curve PNGs (`cha train ...`): a headless figure that saves itself
-and running means of per-step losses."""
+"""Shared pieces of the PNGs (training curves of `cha train ...`, benchmark plots): a headless
+figure that saves itself and running means of per-step losses."""
 from __future__ import annotations
 
 from contextlib import contextmanager
@@ -20,23 +20,31 @@ def pyplot():
 
 
 @contextmanager
-def loss_axes(path: str | Path, title: str, ylabel: str, legend_loc: str = "best") -> Iterator:
-    """Yields the axis of an 8×4.5 in figure; on exit labels it, adds the legend and writes `path`
-    (folders created)."""
+def saved_figure(path: str | Path, rows: int = 1, columns: int = 1, dpi: int = 110, **subplots) -> Iterator:
+    """Yields (figure, axes) of plt.subplots(rows, columns, **subplots); on exit lays it out and
+    writes the PNG `path` (folders created). The figure is closed either way."""
     plt = pyplot()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure, axis = plt.subplots(figsize=(8, 4.5))
+    figure, axes = plt.subplots(rows, columns, **subplots)
     try:
+        yield figure, axes
+        figure.tight_layout()
+        figure.savefig(path, dpi=dpi)
+    finally:
+        plt.close(figure)
+
+
+@contextmanager
+def loss_axes(path: str | Path, title: str, ylabel: str, legend_loc: str = "best") -> Iterator:
+    """Yields the axis of an 8×4.5 in figure; on exit labels it, adds the legend and writes `path`
+    (folders created)."""
+    with saved_figure(path, figsize=(8, 4.5)) as (_, axis):
         yield axis
         axis.set_xlabel("step")
         axis.set_ylabel(ylabel)
         axis.set_title(title)
         axis.legend(loc=legend_loc)
-        figure.tight_layout()
-        figure.savefig(path, dpi=110)
-    finally:
-        plt.close(figure)
 
 
 def plot_running_mean(axis, steps: np.ndarray, values: np.ndarray, label: str, max_window: int = 100,

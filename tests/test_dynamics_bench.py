@@ -15,7 +15,8 @@ from cha_bench.dynamics.baselines import (NEVER_REBUILD, POSE_FEATURES, PoseMLPB
                                           TopologyTrainer, mesh_edges, pose_features, topology_coarse_edges,
                                           topology_feature_config)
 from cha_core.dynamics.features import FeatureConfig
-from cha_bench.dynamics.bench import BenchConfig, Cache, DynamicsBench, held_out_split, report
+from cha_bench.common import ResultCache
+from cha_bench.dynamics.bench import BenchConfig, DynamicsBench, held_out_split, report
 from cha_core.dynamics.sequences import SequenceRecipe, TrainingSequence
 from cha_core.dynamics.train import TrainConfig, Trainer
 from cha_core.garments import MATERIAL_PRESETS, GarmentSize
@@ -129,7 +130,7 @@ def test_quick_bench_end_to_end_on_a_tiny_checkpoint(tmp_path, capsys):
     checkpoint = trainer.checkpoint()
     checkpoint["recipe"] = [asdict(SequenceRecipe(0, "tshirt", "deepmimic_walk", 0, 4))]
     checkpoint["held_out"] = {"clips": ["deepmimic_dance_b"], "subject_seeds_from": 1000}
-    bench = DynamicsBench(checkpoint, TINY, Cache(tmp_path / "cache"), newton=False, progress=False)
+    bench = DynamicsBench(checkpoint, TINY, ResultCache(tmp_path / "cache"), newton=False, progress=False)
     outfit = bench.outfits[0]
     for case in outfit.garments:  # the SNUG-like skinning transforms reproduce the poser's skinning
         assert np.allclose(case.motion.skin(case.scene.rest_vertices), case.skinned, atol=1e-4)

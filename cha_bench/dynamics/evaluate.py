@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cha_bench.common import Column, format_table
 from cha_core.dynamics.sequences import TrainingSequence
 from cha_core.garments import Material
 from cha_core.metrics.energy import frame_energy
@@ -128,16 +129,17 @@ def evaluate_rollout(method: str, sequence: TrainingSequence, material: Material
     return measure_rollout(positions, sequence, material, method, ms, metric_every)
 
 
+REPORT_COLUMNS = [
+    Column("sequence", "sequence", width=34, align="<"), Column("method", "method", width=9, align="<"),
+    Column("frames", "frames", "d", 6), Column("finite", "finite", width=6),
+    Column("eps_c HOOD %", "collision_hood_percent", ".2f", 12), Column("eps_c GAPS %", "collision_gaps_percent", ".2f", 12),
+    Column("max pen mm", lambda report: 1000 * report.max_penetration_m, ".1f", 10),
+    Column("strain p50", "strain_p50", ".3f", 10), Column("p90", "strain_p90", ".3f", 7),
+    Column("p99", "strain_p99", ".3f", 7), Column("eps_e J/kg", "energy_j_per_kg", ".3f", 10),
+    Column("drift mm", "drift_mm", ".1f", 8), Column("end", "end_drift_mm", ".1f", 6),
+    Column("ms/frame", "ms_per_frame", ".1f", 9)]
+
+
 def format_reports(reports: list[RolloutReport]) -> str:
     """A plain-text table of reports."""
-    header = (f"{'sequence':34s} {'method':9s} {'frames':>6s} {'finite':>6s} {'eps_c HOOD %':>12s} "
-              f"{'eps_c GAPS %':>12s} {'max pen mm':>10s} {'strain p50':>10s} {'p90':>7s} {'p99':>7s} "
-              f"{'eps_e J/kg':>10s} {'drift mm':>8s} {'end':>6s} {'ms/frame':>9s}")
-    lines = [header, "-" * len(header)]
-    for report in reports:
-        lines.append(f"{report.sequence:34s} {report.method:9s} {report.frames:6d} {str(report.finite):>6s} "
-                     f"{report.collision_hood_percent:12.2f} {report.collision_gaps_percent:12.2f} "
-                     f"{1000 * report.max_penetration_m:10.1f} {report.strain_p50:10.3f} {report.strain_p90:7.3f} "
-                     f"{report.strain_p99:7.3f} {report.energy_j_per_kg:10.3f} {report.drift_mm:8.1f} "
-                     f"{report.end_drift_mm:6.1f} {report.ms_per_frame:9.1f}")
-    return "\n".join(lines)
+    return format_table(REPORT_COLUMNS, reports)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cha_bench.common import Column, format_table
 from cha_core.dynamics.graph import farthest_point_sampling
 from cha_core.garments import MATERIAL_PRESETS
 
@@ -146,16 +147,15 @@ def time_dynamics(dynamics, motion: OutfitMotion, threads: int = 1, warmup: int 
                        float(np.percentile(totals_ms, 90)), *(float(value) for value in split_ms))
 
 
+SPEED_COLUMNS = [Column("vertices", "vertices", "d", 8), Column("threads", "threads", "d", 7),
+                 Column("garment threads", "garment_threads", "d", 15), Column("ms/frame", "ms_per_frame", ".1f", 9),
+                 Column("p90", "ms_p90", ".1f", 7), Column("fps", lambda report: 1000.0 / report.ms_per_frame, ".1f", 6),
+                 Column("body", "body_ms", ".1f", 6), Column("features", "features_ms", ".1f", 8),
+                 Column("network", "network_ms", ".1f", 8), Column("projection", "projection_ms", ".1f", 10)]
+
+
 def format_speed(reports: list[SpeedReport]) -> str:
-    header = (f"{'vertices':>8s} {'threads':>7s} {'garment threads':>15s} {'ms/frame':>9s} {'p90':>7s} {'fps':>6s} "
-              f"{'body':>6s} {'features':>8s} {'network':>8s} {'projection':>10s}")
-    lines = [header, "-" * len(header)]
-    for report in reports:
-        lines.append(f"{report.vertices:8d} {report.threads:7d} {report.garment_threads:15d} "
-                     f"{report.ms_per_frame:9.1f} {report.ms_p90:7.1f} {1000.0 / report.ms_per_frame:6.1f} "
-                     f"{report.body_ms:6.1f} {report.features_ms:8.1f} {report.network_ms:8.1f} "
-                     f"{report.projection_ms:10.1f}")
-    return "\n".join(lines)
+    return format_table(SPEED_COLUMNS, reports)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from cha_bench.common import Column, format_table, saved_figure
 from cha_core.physics import SolverConfig
 from cha_bench.physics.newton_reference import NewtonConfig
 from cha_bench.physics.sweep import SweepRow, describe, garment_scene, run_sweep
@@ -43,57 +45,45 @@ NEWTON_REFERENCE = NewtonConfig(solver="vbd", substeps=10, iterations=10)
 NEWTON_RESOLUTION_SETTINGS = [NewtonConfig(solver="style3d", substeps=1, iterations=5),
                               NewtonConfig(solver="style3d", substeps=2, iterations=10),
                               NewtonConfig(solver="vbd", substeps=1, iterations=200)]
+SWEEP_COLUMNS = [
+    Column("solver", "solver", width=15, align="<"), Column("setting", "setting", width=44, align="<"),
+    Column("verts", "vertices", "d", 6), Column("eps_g mm", "chamfer_mm", ".2f", 9),
+    Column("mean mm", "mean_distance_mm", ".2f", 8), Column("max mm", "max_distance_mm", ".1f", 8),
+    Column("eps_c %", "collision_rate", ".2f", 8), Column("pen mm", "penetration_mm", ".2f", 7),
+    Column("eps_e J", "energy_j", ".4f", 9), Column("ms/frame", "ms_per_frame", ".0f", 9),
+    Column("conv", lambda row: None if math.isnan(row.converged_fraction) else row.converged_fraction, ".0%", 5)]
 
 
 def newton_available() -> bool:
     return importlib.util.find_spec("newton") is not None
 
 
-def format_table(rows: list[SweepRow]) -> str:
-    header = (f"{'solver':<15} {'setting':<44} {'verts':>6} {'eps_g mm':>9} {'mean mm':>8} {'max mm':>8} "
-              f"{'eps_c %':>8} {'pen mm':>7} {'eps_e J':>9} {'ms/frame':>9} {'conv':>5}")
-    lines = [header, "-" * len(header)]
-    for row in rows:
-        lines.append(f"{row.solver:<15} {row.setting:<44} {row.vertices:>6} {row.chamfer_mm:>9.2f} "
-                     f"{row.mean_distance_mm:>8.2f} {row.max_distance_mm:>8.1f} {row.collision_rate:>8.2f} "
-                     f"{row.penetration_mm:>7.2f} {row.energy_j:>9.4f} {row.ms_per_frame:>9.0f} "
-                     f"{'-' if row.converged_fraction != row.converged_fraction else f'{row.converged_fraction:.0%}':>5}")
-    return "\n".join(lines)
-
-
 def plot(rows: list[SweepRow], path: Path, title: str) -> None:
-    import matplotlib
+    with saved_figure(path, dpi=130, figsize=(8, 5.5)) as (figure, axis):
+        from matplotlib import colormaps
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axis = plt.subplots(figsize=(8, 5.5))
-    markers = {"ours": "o", "newton-style3d": "s", "newton-vbd": "^"}
-    resolutions = sorted({row.vertices for row in rows})
-    colours = plt.cm.viridis([i / max(len(resolutions) - 1, 1) for i in range(len(resolutions))])
-    for row in rows:
-        if row.setting.startswith("reference"):
-            continue
-        colour = colours[resolutions.index(row.vertices)]
-        axis.scatter(row.ms_per_frame, max(row.chamfer_mm, 1e-3), marker=markers.get(row.solver, "x"),
-                     color=colour, s=50)
-        axis.annotate(f"{row.solver.replace('newton-', '')} {row.setting}", (row.ms_per_frame, row.chamfer_mm),
-                      fontsize=6, xytext=(3, 3), textcoords="offset points")
-    for solver, marker in markers.items():
-        axis.scatter([], [], marker=marker, color="grey", label=solver)
-    for resolution, colour in zip(resolutions, colours):
-        axis.scatter([], [], marker="o", color=colour, label=f"{resolution} vertices")
-    axis.set_xscale("log")
-    axis.set_yscale("log")
-    axis.set_xlabel("ms / frame (this machine, CPU)")
-    axis.set_ylabel("ε_g vs tight reference (mm, mean over frames)")
-    axis.set_title(title, fontsize=9)
-    axis.grid(True, which="both", alpha=0.3)
-    axis.legend(fontsize=7)
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
+        markers = {"ours": "o", "newton-style3d": "s", "newton-vbd": "^"}
+        resolutions = sorted({row.vertices for row in rows})
+        colours = colormaps["viridis"]([i / max(len(resolutions) - 1, 1) for i in range(len(resolutions))])
+        for row in rows:
+            if row.setting.startswith("reference"):
+                continue
+            colour = colours[resolutions.index(row.vertices)]
+            axis.scatter(row.ms_per_frame, max(row.chamfer_mm, 1e-3), marker=markers.get(row.solver, "x"),
+                         color=colour, s=50)
+            axis.annotate(f"{row.solver.replace('newton-', '')} {row.setting}", (row.ms_per_frame, row.chamfer_mm),
+                          fontsize=6, xytext=(3, 3), textcoords="offset points")
+        for solver, marker in markers.items():
+            axis.scatter([], [], marker=marker, color="grey", label=solver)
+        for resolution, colour in zip(resolutions, colours):
+            axis.scatter([], [], marker="o", color=colour, label=f"{resolution} vertices")
+        axis.set_xscale("log")
+        axis.set_yscale("log")
+        axis.set_xlabel("ms / frame (this machine, CPU)")
+        axis.set_ylabel("ε_g vs tight reference (mm, mean over frames)")
+        axis.set_title(title, fontsize=9)
+        axis.grid(True, which="both", alpha=0.3)
+        axis.legend(fontsize=7)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         settings = (ours, newton) if index == 0 else (OUR_RESOLUTION_SETTINGS,
                                                      NEWTON_RESOLUTION_SETTINGS if use_newton else [])
         rows.extend(run_sweep(scene, *settings, reference=reference, progress=True))
-    table = format_table(rows)
+    table = format_table(SWEEP_COLUMNS, rows)
     print(f"cloth solver sweep: {args.garment} on anny, {args.clip}, {frames} frames at 30 fps; reference = "
           f"ours newton tol={reference.tolerance:g} it<={reference.max_iterations} on the same mesh "
           f"(above {args.own_max_vertices} vertices: newton {describe(NEWTON_REFERENCE)} VBD); "

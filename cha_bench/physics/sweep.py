@@ -72,6 +72,19 @@ def resample_garment(vertices: np.ndarray, faces: np.ndarray, vertex_budget: int
     return geometry.isotropic_remesh(vertices, faces, edge_length)
 
 
+def resampled_garment(garment, body, vertex_budget: int):
+    """GarmentData with its mesh resampled to about vertex_budget vertices and skin weights re-transferred."""
+    from cha_core.avatar.model import MeshData
+    from cha_core.garments import transfer_skin_weights
+    from cha_core.garments.geometry import vertex_normals
+
+    vertices, faces = resample_garment(garment.mesh.vertices.astype(np.float64), garment.mesh.faces, vertex_budget)
+    bones, weights = transfer_skin_weights(body, vertices, faces)
+    return replace(garment, mesh=MeshData(vertices=vertices.astype(np.float32), faces=faces,
+                                          normals=vertex_normals(vertices, faces).astype(np.float32),
+                                          skin_bones=bones, skin_weights=weights))
+
+
 def garment_scene(garment_type: str = "tshirt", clip: str = "deepmimic_walk", frames: int = 30,
                   vertex_budget: int | None = None, material: str = "cotton", first_frame: int = 0,
                   lead_in: int = 6) -> ClothScene:
@@ -84,24 +97,16 @@ def garment_scene(garment_type: str = "tshirt", clip: str = "deepmimic_walk", fr
     (vertex-space blend with a smoothstep) and plays `frames` clip frames; the scene has
     1 + lead_in + frames frames in all.
     """
-    from cha_core.avatar.model import MeshData
     from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.motion.library import load_clip
     from cha_core.drive.poser import AvatarPoser
-    from cha_core.garments import GarmentBody, make_garment, transfer_skin_weights
-    from cha_core.garments import geometry
+    from cha_core.garments import GarmentBody, make_garment
 
     avatar = make_body_avatar(None, "crosscheck")
     body = GarmentBody.from_avatar(avatar)
     garment = make_garment(garment_type, body, material=material)
     if vertex_budget is not None:
-        vertices, faces = resample_garment(garment.mesh.vertices.astype(np.float64), garment.mesh.faces,
-                                           vertex_budget)
-        bones, weights = transfer_skin_weights(body, vertices, faces)
-        mesh = MeshData(vertices=vertices.astype(np.float32), faces=faces,
-                        normals=geometry.vertex_normals(vertices, faces).astype(np.float32),
-                        skin_bones=bones, skin_weights=weights)
-        garment = replace(garment, mesh=mesh)
+        garment = resampled_garment(garment, body, vertex_budget)
     avatar.garments = [garment]
     poser = AvatarPoser(avatar)
     motion = load_clip(clip)

@@ -29,7 +29,6 @@ the prediction's seconds.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -42,6 +41,7 @@ from tqdm import tqdm
 from cha_core.data.loaders import ReconDataset
 from cha_core.recon.dataset import PrepareConfig, SubjectCache, prepare_set
 from cha_core.recon.groundtruth import ClothedSurface
+from cha_bench.common import Column, ResultCache, format_table, missing_data, saved_figure, use_repo_anny_cache
 from cha_bench.recon.samba import (SAMBA_DIR, fit_body, keyframe_choice, load_samba, pool_frames,
                                    render_views, samba_frames)
 from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, ReconstructedMesh, Reconstructor, make_keyframes
@@ -92,19 +92,10 @@ def save_comparison(renderer: Renderer, meshes: dict[str, tuple[np.ndarray, np.n
     """PNG grid: one row of 4 normal views per named mesh."""
     rows = normal_views(renderer, list(meshes.values()), reference_vertices, resolution=256)
     image = np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure, axis = plt.subplots(figsize=(10, 2.6 * len(rows)))
-    axis.imshow(image)
-    axis.set_yticks([256 * (index + 0.5) for index in range(len(rows))], list(meshes))
-    axis.set_xticks([256 * (index + 0.5) for index in range(4)], ["front", "left", "back", "right"])
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
+    with saved_figure(path, dpi=100, figsize=(10, 2.6 * len(rows))) as (figure, axis):
+        axis.imshow(image)
+        axis.set_yticks([256 * (index + 0.5) for index in range(len(rows))], list(meshes))
+        axis.set_xticks([256 * (index + 0.5) for index in range(4)], ["front", "left", "back", "right"])
     return path
 
 
@@ -173,18 +164,21 @@ class NormalCache:
 
     def __init__(self, normal_net):
         self.normal_net = normal_net
-        self.entries: dict[tuple, tuple[torch.Tensor, float]] = {}
-        self.predictions = 0
+        self.results = ResultCache(in_memory=True)
+
+    @property
+    def predictions(self) -> int:
+        return self.results.misses
 
     def fill(self, key: tuple, frames) -> float:
         """Set frames.normal from the cache (predicting on a miss); returns the seconds."""
-        if key not in self.entries:
+        def predict() -> tuple[torch.Tensor, float]:
             started = time.perf_counter()
             with torch.no_grad():
                 predicted = self.normal_net.predict(frames)
-            self.entries[key] = (predicted, time.perf_counter() - started)
-            self.predictions += 1
-        frames.normal, seconds = self.entries[key]
+            return predicted, time.perf_counter() - started
+
+        frames.normal, seconds = self.results.get("normals", key, predict)
         return seconds
 
 
@@ -216,53 +210,46 @@ def _method_rows(totals: dict[tuple, list[dict]]) -> list[dict]:
             for (name, count), results in totals.items()]
 
 
-def _print_rows(title: str, rows: list[dict]) -> None:
-    print(title)
-    print(f"{'method':<14} {'N':>3} {'P2S cm':>8} {'Chamfer cm':>11} {'normal':>8} {'s/subject':>10} "
-          f"{'normals s':>10} {'surface s':>10}")
-    for row in rows:
-        print(f"{row['method']:<14} {row['frames']:>3} {row['p2s_cm']:>8.2f} {row['chamfer_cm']:>11.2f} "
-              f"{row['normal']:>8.3f} {row['seconds']:>10.1f} {row.get('normals_s', 0.0):>10.2f} "
-              f"{row.get('surface_s', 0.0):>10.1f}")
+METHOD_COLUMNS = [Column("method", "method", width=14, align="<"), Column("N", "frames", "d", 3),
+                  Column("P2S cm", "p2s_cm", ".2f", 8), Column("Chamfer cm", "chamfer_cm", ".2f", 11),
+                  Column("normal", "normal", ".3f", 8), Column("s/subject", "seconds", ".1f", 10),
+                  Column("normals s", lambda row: row.get("normals_s", 0.0), ".2f", 10),
+                  Column("surface s", lambda row: row.get("surface_s", 0.0), ".1f", 10)]
+GRID_COLUMNS = [Column("grid", lambda row: f"{row['resolution']}³", width=6),
+                Column("coarse", lambda row: f"{coarse_for(row['resolution'])}³", width=7),
+                Column("P2S cm", "p2s_cm", ".2f", 8), Column("Chamfer cm", "chamfer_cm", ".2f", 11),
+                Column("normal", "normal", ".3f", 8), Column("s/subject", "seconds", ".1f", 10),
+                Column("SDF points", "evaluations", ".0f", 11)]
 
 
 def _plot(rows: dict[str, list[dict]], sweep: list[dict], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, (accuracy, timing, grid) = plt.subplots(1, 3, figsize=(16, 4.4))
-    for (subject_set, set_rows), style in zip(rows.items(), ("-", "--")):
-        for method, colour in (("average", "C1"), ("attention", "C0")):
-            chosen = sorted((row for row in set_rows if row["method"] in (method, "single frame")),
-                            key=lambda row: row["frames"])
-            counts = [row["frames"] for row in chosen]
-            accuracy.plot(counts, [row["chamfer_cm"] for row in chosen], "o" + style, color=colour,
-                          label=f"{subject_set} {method}")
-            timing.plot(counts, [row["seconds"] for row in chosen], "o" + style, color=colour,
-                        label=f"{subject_set} {method}")
-        body = [row for row in set_rows if row["method"] == "body only"]
-        if body:
-            accuracy.axhline(body[0]["chamfer_cm"], color="0.5", linestyle=style, label=f"{subject_set} body only")
-    timing.axhline(60.0, color="C3", linestyle=":", label="goal 60 s (N = 5)")
-    accuracy.set(xlabel="keyframes N", ylabel="Chamfer (cm)", title="accuracy vs keyframes")
-    timing.set(xlabel="keyframes N", ylabel="seconds per subject", title="modelling time vs keyframes")
-    accuracy.legend(fontsize=7)
-    timing.legend(fontsize=7)
-    if sweep:
-        grid.plot([row["seconds"] for row in sweep], [row["chamfer_cm"] for row in sweep], "o-", label="Chamfer")
-        grid.plot([row["seconds"] for row in sweep], [row["p2s_cm"] for row in sweep], "s--", label="P2S")
-        for row in sweep:
-            grid.annotate(f"{row['resolution']}³", (row["seconds"], row["chamfer_cm"]))
-        grid.legend(fontsize=7)
-    else:
-        grid.text(0.5, 0.5, "no grid sweep in this run", ha="center", transform=grid.transAxes)
-    grid.set(xlabel="seconds per subject", ylabel="cm", title="grid resolution: accuracy costs time")
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    with saved_figure(path, 1, 3, dpi=110, figsize=(16, 4.4)) as (figure, (accuracy, timing, grid)):
+        for (subject_set, set_rows), style in zip(rows.items(), ("-", "--")):
+            for method, colour in (("average", "C1"), ("attention", "C0")):
+                chosen = sorted((row for row in set_rows if row["method"] in (method, "single frame")),
+                                key=lambda row: row["frames"])
+                counts = [row["frames"] for row in chosen]
+                accuracy.plot(counts, [row["chamfer_cm"] for row in chosen], "o" + style, color=colour,
+                              label=f"{subject_set} {method}")
+                timing.plot(counts, [row["seconds"] for row in chosen], "o" + style, color=colour,
+                            label=f"{subject_set} {method}")
+            body = [row for row in set_rows if row["method"] == "body only"]
+            if body:
+                accuracy.axhline(body[0]["chamfer_cm"], color="0.5", linestyle=style, label=f"{subject_set} body only")
+        timing.axhline(60.0, color="C3", linestyle=":", label="goal 60 s (N = 5)")
+        accuracy.set(xlabel="keyframes N", ylabel="Chamfer (cm)", title="accuracy vs keyframes")
+        timing.set(xlabel="keyframes N", ylabel="seconds per subject", title="modelling time vs keyframes")
+        accuracy.legend(fontsize=7)
+        timing.legend(fontsize=7)
+        if sweep:
+            grid.plot([row["seconds"] for row in sweep], [row["chamfer_cm"] for row in sweep], "o-", label="Chamfer")
+            grid.plot([row["seconds"] for row in sweep], [row["p2s_cm"] for row in sweep], "s--", label="P2S")
+            for row in sweep:
+                grid.annotate(f"{row['resolution']}³", (row["seconds"], row["chamfer_cm"]))
+            grid.legend(fontsize=7)
+        else:
+            grid.text(0.5, 0.5, "no grid sweep in this run", ha="center", transform=grid.transAxes)
+        grid.set(xlabel="seconds per subject", ylabel="cm", title="grid resolution: accuracy costs time")
     return path
 
 
@@ -392,12 +379,15 @@ def samba_rows(args, renderer: Renderer, reconstructors: dict[str, Reconstructor
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
+    use_repo_anny_cache()
     torch.set_num_threads(max(1, args.threads))
     reconstructors = {fusion: Reconstructor.shipped(fusion, args.weights) for fusion in ("attention", "average")}
     image_size = torch.load(Path(args.weights) / "implicit.pt", map_location="cpu",
                             weights_only=False)["recipe"]["prepare"]["image_size"]
     normals = NormalCache(reconstructors["attention"].normal_net)
+    if args.samba and not Path(args.samba).is_dir():
+        print(missing_data(Path(args.samba), "samba rows"))
+        args.samba = ""
     if not args.data and not args.samba:
         raise SystemExit("nothing to bench: --data and --samba are both empty")
     with Renderer() as renderer:
@@ -409,8 +399,8 @@ def main(argv: list[str] | None = None) -> int:
     if synthetic is not None:
         totals, sweep_totals, cache, subjects, comparison = synthetic
         rows["synthetic"] = _method_rows(totals)
-        _print_rows(f"{len(subjects)} held-out synthetic subjects of {args.data} (canonical mesh vs canonical ground "
-                    f"truth)", rows["synthetic"])
+        print(format_table(METHOD_COLUMNS, rows["synthetic"], f"{len(subjects)} held-out synthetic subjects of "
+                           f"{args.data} (canonical mesh vs canonical ground truth)", rule=False))
         maps = normal_map_errors(reconstructors["attention"].normal_net, cache, subjects)
         print(f"\nnormal maps of those subjects' {sum(cache.frame_count(s) for s in subjects)} frames "
               f"({image_size} px), L1 of xyz inside the true silhouette: body prior {maps['prior_l1']:.3f}, "
@@ -424,19 +414,15 @@ def main(argv: list[str] | None = None) -> int:
               f"{np.mean(info['scan_to_body_cm']):.2f} cm, body-to-scan {np.mean(info['body_to_scan_cm']):.2f} cm "
               f"(mean over the pool frames); keyframe set-up (body prior renders) "
               + ", ".join(f"N={n} {s:.2f} s" for n, s in info["keyframe_seconds"].items()))
-        _print_rows("samba (canonical mesh posed back into each pool frame vs that real mesh, mean over the pool)",
-                    rows["samba"])
+        print(format_table(METHOD_COLUMNS, rows["samba"], "samba (canonical mesh posed back into each pool frame vs "
+                           "that real mesh, mean over the pool)", rule=False))
         plots.append(samba_comparison)
     sweep = [{"resolution": resolution, **{key: float(np.mean([r[key] for r in results])) for key in results[0]}}
              for resolution, results in sorted(sweep_totals.items())]
     if sweep:
         swept = sum(subject < args.sweep_subjects for subject in subjects)
-        print(f"\ngrid sweep (attention, N = {args.sweep_frames}, {swept} synthetic subjects)")
-        print(f"{'grid':>6} {'coarse':>7} {'P2S cm':>8} {'Chamfer cm':>11} {'normal':>8} {'s/subject':>10} "
-              f"{'SDF points':>11}")
-    for row in sweep:
-        print(f"{row['resolution']:>5}³ {coarse_for(row['resolution']):>6}³ {row['p2s_cm']:>8.2f} "
-              f"{row['chamfer_cm']:>11.2f} {row['normal']:>8.3f} {row['seconds']:>10.1f} {row['evaluations']:>11.0f}")
+        print("\n" + format_table(GRID_COLUMNS, sweep, f"grid sweep (attention, N = {args.sweep_frames}, {swept} "
+                                   "synthetic subjects)", rule=False))
     plot = _plot(rows, sweep, Path(args.out) / "recon.png")
     print("plots: " + ", ".join(str(path) for path in [plot, *plots] if path is not None))
     return 0
