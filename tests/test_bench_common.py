@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import ast
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest

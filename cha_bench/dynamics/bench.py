@@ -20,7 +20,9 @@ vertices inside the body, mean over frames; ms/frame: wall time of the method on
 - Accuracy vs time: inference knobs of the checkpoint (K, coarse ratio, graph rebuild interval,
   global-optimisation iterations, tether slack) and small variants trained with the short budget
   (message-passing steps, latent size); table and Pareto PNG.
-Reference rollouts and the short trainings are cached under OUT/cache, keyed by their inputs.
+Reference rollouts and the short trainings are cached under OUT/cache, keyed by their inputs
+(cha_bench.common.ResultCache). The sequences are built in cases.py, the methods run in
+rollouts.py and are scored and printed in tables.py.
 
     cha bench dynamics [--quick] [--checkpoint PATH] [--out out/bench] [--no-newton] [--no-cache]
 """
@@ -132,7 +134,7 @@ class DynamicsBench:
         self.outfits = self._table_outfits()
         self._references: dict[str, np.ndarray] = {}
         self._reference_ms: dict[str, float] = {}
-        self.reference_computed_s = self.reference_cached_s = 0.0  # reference solver seconds run now / saved by the cache
+        self.reference_computed_s = self.reference_cached_s = 0.0  # solver seconds run now / saved by the cache
 
     def _table_outfits(self) -> list[OutfitCase]:
         from cha_core.data import make_subject
@@ -432,7 +434,8 @@ def report(bench: DynamicsBench, out: Path, checkpoint_name: str = "") -> dict:
     pareto = plot_pareto(points, out / "dynamics_pareto.png", "dynamics: accuracy vs time")
     table = plot_table(rows, speed, out / "dynamics.png")
     print(f"\nwrote {table} and {pareto}; tables took {(time.perf_counter() - started) / 60:.1f} min, of which the "
-          f"reference solver {bench.reference_computed_s / 60:.1f} min (another {bench.reference_cached_s / 60:.1f} min of "
+          f"reference solver {bench.reference_computed_s / 60:.1f} min (another "
+          f"{bench.reference_cached_s / 60:.1f} min of "
           f"reference rollouts came from the cache)")
     return {"table1": rows, "table6": six, "generalisation": general, "speed": speed, "sweep": points}
 

@@ -132,7 +132,8 @@ def evaluate_rollout(method: str, sequence: TrainingSequence, material: Material
 REPORT_COLUMNS = [
     Column("sequence", "sequence", width=34, align="<"), Column("method", "method", width=9, align="<"),
     Column("frames", "frames", "d", 6), Column("finite", "finite", width=6),
-    Column("eps_c HOOD %", "collision_hood_percent", ".2f", 12), Column("eps_c GAPS %", "collision_gaps_percent", ".2f", 12),
+    Column("eps_c HOOD %", "collision_hood_percent", ".2f", 12),
+    Column("eps_c GAPS %", "collision_gaps_percent", ".2f", 12),
     Column("max pen mm", lambda report: 1000 * report.max_penetration_m, ".1f", 10),
     Column("strain p50", "strain_p50", ".3f", 10), Column("p90", "strain_p90", ".3f", 7),
     Column("p99", "strain_p99", ".3f", 7), Column("eps_e J/kg", "energy_j_per_kg", ".3f", 10),

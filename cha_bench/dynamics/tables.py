@@ -73,7 +73,8 @@ def format_speed(entries: list[dict], title: str) -> str:
     """The speed test: ms/frame of ours, ours + global optimisation and newton per garment vertex count."""
     return format_table([
         Column("verts", "vertices", "d", 6), Column("ours ms", "ours", ".1f", 8),
-        Column("fps", lambda entry: 1000.0 / entry["ours"], ".1f", 6), Column("ours+global ms", "ours_global", ".1f", 15),
+        Column("fps", lambda entry: 1000.0 / entry["ours"], ".1f", 6),
+        Column("ours+global ms", "ours_global", ".1f", 15),
         Column("newton 1x5 ms", nan_if_missing("newton"), ".1f", 14),
         Column("newton/ours", lambda entry: entry.get("newton", math.nan) / entry["ours"], ".2f", 12),
         Column("eps_g ours", nan_if_missing("eps_g ours"), ".2f", 11),
@@ -85,8 +86,8 @@ def format_sweep(points: list[dict], title: str) -> str:
     """The accuracy-vs-time points: knob, value, ε_g, ε_c, ε_e, ms/frame."""
     return format_table([
         Column("knob", "knob", width=24, align="<"), Column("value", "value", width=18, align="<"),
-        Column("eps_g mm", "eps_g", ".2f", 9), Column("eps_c %", "eps_c", ".2f", 8), Column("eps_e J", "eps_e", ".4f", 9),
-        Column("ms/frame", "ms", ".1f", 9)], points, title)
+        Column("eps_g mm", "eps_g", ".2f", 9), Column("eps_c %", "eps_c", ".2f", 8),
+        Column("eps_e J", "eps_e", ".4f", 9), Column("ms/frame", "ms", ".1f", 9)], points, title)
 
 
 def plot_pareto(points: list[dict], path: Path, title: str) -> Path:

@@ -149,7 +149,8 @@ def time_dynamics(dynamics, motion: OutfitMotion, threads: int = 1, warmup: int 
 
 SPEED_COLUMNS = [Column("vertices", "vertices", "d", 8), Column("threads", "threads", "d", 7),
                  Column("garment threads", "garment_threads", "d", 15), Column("ms/frame", "ms_per_frame", ".1f", 9),
-                 Column("p90", "ms_p90", ".1f", 7), Column("fps", lambda report: 1000.0 / report.ms_per_frame, ".1f", 6),
+                 Column("p90", "ms_p90", ".1f", 7),
+                 Column("fps", lambda report: 1000.0 / report.ms_per_frame, ".1f", 6),
                  Column("body", "body_ms", ".1f", 6), Column("features", "features_ms", ".1f", 8),
                  Column("network", "network_ms", ".1f", 8), Column("projection", "projection_ms", ".1f", 10)]
 
