@@ -14,6 +14,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Garment.msg"
   "msg/AvatarModel.msg"
   "msg/AvatarFrame.msg"
+  "msg/AvatarStream.msg"
   DEPENDENCIES builtin_interfaces std_msgs sensor_msgs
 )
 
