@@ -23,13 +23,12 @@ def avatar():
     return load_avatar(REPO / "bags" / "demo_avatar.npz")
 
 
-@pytest.fixture(scope="module")
-def motion(avatar):
-    """FRAMES frames: (params, garments) with a walking-like pose and garments that deviate from
+def walking_motion(avatar, frames: int = FRAMES) -> list[tuple[SmplxParams, list[np.ndarray]]]:
+    """`frames` frames: (params, garments) with a walking-like pose and garments that deviate from
     their skinned pose by a smooth swing (up to 4 cm), 1.5 mm wrinkles and 20 vertices 6 cm astray."""
     poser = AvatarPoser(avatar)
-    frames = []
-    for frame in range(FRAMES):
+    motion = []
+    for frame in range(frames):
         rng = np.random.default_rng(7)  # the same wrinkles and stray vertices on every frame
         phase = 0.2 * frame
         body_pose = np.zeros((21, 3), np.float32)
@@ -45,8 +44,13 @@ def motion(avatar):
             jumps = np.zeros_like(garment)
             jumps[rng.choice(len(garment), 20, replace=False)] = 0.06 * rng.normal(size=(20, 3))
             garments.append((garment + swing + noise + jumps).astype(np.float32))
-        frames.append((params, garments))
-    return frames
+        motion.append((params, garments))
+    return motion
+
+
+@pytest.fixture(scope="module")
+def motion(avatar):
+    return walking_motion(avatar)
 
 
 def _errors(decoded, garments) -> np.ndarray:
