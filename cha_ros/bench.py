@@ -12,6 +12,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "dynamics": ("cha_core.dynamics.bench", "cloth dynamics network vs baselines: Table I/VI, generalisation, speed, Pareto"),
     "latency": ("cha_ros.bench_latency", "graph latency at 30 Hz live input: per stage mean/p95, drops, serialization"),
     "recon": ("cha_core.recon.bench", "canonical reconstruction: P2S/Chamfer/normal vs N frames, fusion, grid; s/subject"),
+    "stream": ("cha_bench.stream", "compact avatar stream: bytes/frame, Mbit/s, garment/body error, encode/decode ms "
+               "per coding choice; --hosts: two network namespaces, impaired link"),
 }
 
 

@@ -79,10 +79,15 @@ def test_sender_to_receiver_rebuilds_the_frames(rclpy_context, executor, avatar,
     poser = AvatarPoser(avatar)
     for index, (params, garments) in enumerate(motion):
         stamp = ns_to_stamp(BASE_NS + index * FRAME_NS)
+        body, _ = poser.pose(params)
+        frame = avatar_frame_to_msg(avatar, index, body, garments, ["posing"], [1.0], stamp, "camera")
+        if index == 1:  # the frame before its body_params: it waits for them
+            probe.source.publish(frame)
+            assert spin_until(executor, lambda: len(sender.frames_waiting) == 1, timeout=5.0)
         probe.params.publish(body_params_to_msg(params, stamp))
         spin_until(executor, lambda: len(sender.params_by_stamp) > index, timeout=5.0)
-        body, _ = poser.pose(params)
-        probe.source.publish(avatar_frame_to_msg(avatar, index, body, garments, ["posing"], [1.0], stamp, "camera"))
+        if index != 1:
+            probe.source.publish(frame)
         assert spin_until(executor, lambda: len(probe.frames) > index, timeout=10.0), f"frame {index} not rebuilt"
     assert spin_until(executor, lambda: probe.markers)
     assert [s.keyframe for s in probe.streams] == [True, False, False, False, True, False]
@@ -96,7 +101,8 @@ def test_sender_to_receiver_rebuilds_the_frames(rclpy_context, executor, avatar,
         assert np.abs(body - poser.pose(motion[index][0])[0]).max() < 1e-3
     # ~1-3 kB per frame against ~100 kB of raw float32 garment vertices
     assert max(len(s.payload) for s in probe.streams) < 0.1 * 12 * len(np.concatenate(motion[0][1]))
-    assert receiver.state == "synced" and receiver.lost_frames == 0
+    assert receiver.state == "synced" and receiver.lost_frames == 0 and not sender.frames_waiting
+    assert sender.diagnostics.dropped == 0
     assert spin_until(executor, lambda: probe.has(DiagnosticStatus.OK, "synced"))
 
 

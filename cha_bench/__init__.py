@@ -1,0 +1,1 @@
+"""Benchmarks: `cha bench NAME` (one module per stage; see cha_ros/bench.py)."""

@@ -1,0 +1,19 @@
+# Telepresence, receiving host: the compact stream (/avatar_stream) and the latched avatar (/avatar,
+# sent once) from the sending host (config/graph_stream_sender.yaml) are rebuilt into full
+# /avatar_frame and /avatar_marker (RViz / Foxglove) and shown by rerun. The receiver reports
+# synced / waiting for keyframe / avatar version mismatch on /diagnostics.
+#   cha launch config/graph_stream_receiver.yaml
+#   cha launch config/graph_stream_receiver.yaml --set rerun_bridge.mode=serve
+grace_s: 2.0
+nodes:
+  - name: stream_receiver
+    module: cha_ros.stream_receiver
+    params:
+      marker_rate_hz: 5.0
+
+  - name: rerun_bridge
+    module: cha_ros.rerun_bridge
+    params_files: [rerun_bridge.yaml]
+    params:
+      output: out/telepresence.rrd
+      log_images: false
