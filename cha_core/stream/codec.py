@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 from scipy import sparse
-from scipy.linalg import cho_factor, cho_solve
+from scipy.sparse.linalg import splu
 
 from cha_core.avatar.model import Avatar
 from cha_core.body.smplx_layout import SmplxParams
@@ -259,7 +259,7 @@ class DeviationBasis:
 
     C = coarse_level's node count for `ratio` (no basis: C = 0 when ratio is 0); each vertex
     interpolates its `k` nearest nodes. `fit` is the least-squares coefficient fit (C, 3) of a
-    field (V, 3) (normal equations, inverted once, with a 1e-6 relative ridge so that
+    field (V, 3) (sparse normal equations, LU-factored once, with a 1e-6 relative ridge so that
     nodes with little support stay determined); `evaluate` maps coefficients back to (V, 3).
     """
 
@@ -267,7 +267,7 @@ class DeviationBasis:
         rest = np.asarray(rest_vertices, np.float64)
         self.vertex_count = len(rest)
         if ratio == 0.0 or len(rest) == 0:
-            self.size, self._matrix, self._inverse = 0, None, None
+            self.size, self._matrix, self._solver = 0, None, None
             return
         level = coarse_level(rest, ratio, k, min_nodes=min(8, len(rest)))
         neighbours = level.interpolation_index.shape[1]
@@ -276,17 +276,17 @@ class DeviationBasis:
             (level.interpolation_weight.reshape(-1).astype(np.float64),
              (np.repeat(np.arange(len(rest)), neighbours), level.interpolation_index.reshape(-1))),
             shape=(len(rest), self.size))
-        normal = (self._matrix.T @ self._matrix).toarray()
-        ridge = 1e-6 * max(float(np.trace(normal)) / self.size, 1e-12)
-        # the inverse once: one small dense product per frame (LAPACK's triangular solves on a
-        # (C, 3) right-hand side took ~50 ms per garment on a loaded 2-core machine)
-        self._inverse = cho_solve(cho_factor(normal + ridge * np.eye(self.size)), np.eye(self.size))
+        normal = (self._matrix.T @ self._matrix).tocsc()
+        ridge = 1e-6 * max(float(normal.diagonal().sum()) / self.size, 1e-12)
+        # sparse LU of the (sparse) normal matrix: dense BLAS products and solves of this size took
+        # 15-50 ms per garment with OpenBLAS threads spinning on two loaded cores
+        self._solver = splu((normal + ridge * sparse.identity(self.size, format="csc")).tocsc())
 
     def fit(self, field: np.ndarray) -> np.ndarray:
         """Least-squares coefficients (C, 3) of a field (V, 3)."""
         if self.size == 0:
             return np.zeros((0, 3))
-        return self._inverse @ (self._matrix.T @ np.asarray(field, np.float64))
+        return self._solver.solve(np.asarray(self._matrix.T @ np.asarray(field, np.float64)))
 
     def evaluate(self, coefficients: np.ndarray) -> np.ndarray:
         """The field (V, 3) of coefficients (C, 3)."""
