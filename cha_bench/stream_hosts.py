@@ -108,8 +108,9 @@ def feed(frames_dir: Path, log: Path, seconds: float, rate_hz: float = 30.0) -> 
 
 
 def probe(log: Path, seconds: float) -> int:
-    """Log 'frame STAMP_NS ARRIVAL_NS INDEX' per rebuilt avatar_frame and 'state ARRIVAL_NS MESSAGE'
-    per change of the stream_receiver's /diagnostics message, for `seconds`."""
+    """Log 'frame STAMP_NS ARRIVAL_NS INDEX' per rebuilt avatar_frame (newest-only: a slow probe
+    misses some), 'state ARRIVAL_NS MESSAGE' per change of the stream_receiver's /diagnostics message
+    and 'counts ARRIVAL_NS FRAMES LOST RESYNCS' (its own counters) per report, for `seconds`."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.node import Node
@@ -128,10 +129,15 @@ def probe(log: Path, seconds: float) -> int:
 
     def on_diagnostics(msg) -> None:
         for status in msg.status:
-            if status.name.endswith("stream_receiver") and status.message != last_state[0]:
+            if not status.name.endswith("stream_receiver"):
+                continue
+            values = {item.key: item.value for item in status.values}
+            if "frames" in values:
+                out.write(f"counts {time.time_ns()} {values['frames']} {values['lost_frames']} {values['resyncs']}\n")
+            if status.message != last_state[0]:
                 last_state[0] = status.message
                 out.write(f"state {time.time_ns()} {status.message}\n")
-                out.flush()
+            out.flush()
 
     node.create_subscription(get_message("cha_msgs/AvatarFrame"), "/rx/avatar_frame", on_frame, NEWEST_ONLY)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 50)
@@ -215,6 +221,12 @@ def analyse(sent_log: Path, probe_log: Path, phases: list[tuple[str, float, floa
     lines.append(f"cut {cut[1] - cut[0]:.1f} s: first frame of any age {((any_after[0] - cut_end_ns) * 1e-9) if any_after else float('nan'):.2f} s "
                  f"after the link returned; first frame captured after it rebuilt {resync:.2f} s after "
                  f"(resynchronisation); receiver reported 'waiting for keyframe' {len(waiting)} time(s) from the cut on")
+    counts = _read(probe_log, "counts")
+    if counts:
+        _, frames, rest = counts[-1]
+        lost, resyncs = rest.split()
+        lines.append(f"receiver's own count over the run: {frames} frames rebuilt, {lost} stream frames lost "
+                     f"(sequence gaps), {resyncs} resynchronisation(s)")
     summary["resync_s"] = resync
     return "\n".join(lines), dict(summary, arrivals=arrivals, sent=sent)
 
