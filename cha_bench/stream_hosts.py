@@ -120,31 +120,31 @@ def probe(log: Path, seconds: float) -> int:
 
     rclpy.init()
     node = Node("stream_probe")
-    out = open(log, "w")
     last_state = [None]
+    with open(log, "w") as out:
 
-    def on_frame(msg) -> None:
-        out.write(f"frame {stamp_to_ns(msg.header.stamp)} {time.time_ns()} {msg.frame_index}\n")
-        out.flush()
-
-    def on_diagnostics(msg) -> None:
-        for status in msg.status:
-            if not status.name.endswith("stream_receiver"):
-                continue
-            values = {item.key: item.value for item in status.values}
-            if "frames" in values:
-                out.write(f"counts {time.time_ns()} {values['frames']} {values['lost_frames']} {values['resyncs']}\n")
-            if status.message != last_state[0]:
-                last_state[0] = status.message
-                out.write(f"state {time.time_ns()} {status.message}\n")
+        def on_frame(msg) -> None:
+            out.write(f"frame {stamp_to_ns(msg.header.stamp)} {time.time_ns()} {msg.frame_index}\n")
             out.flush()
 
-    node.create_subscription(get_message("cha_msgs/AvatarFrame"), "/rx/avatar_frame", on_frame, NEWEST_ONLY)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 50)
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        rclpy.spin_once(node, timeout_sec=0.05)
-    out.close()
+        def on_diagnostics(msg) -> None:
+            for status in msg.status:
+                if not status.name.endswith("stream_receiver"):
+                    continue
+                values = {item.key: item.value for item in status.values}
+                if "frames" in values:
+                    out.write(f"counts {time.time_ns()} {values['frames']} {values['lost_frames']} "
+                              f"{values['resyncs']}\n")
+                if status.message != last_state[0]:
+                    last_state[0] = status.message
+                    out.write(f"state {time.time_ns()} {status.message}\n")
+                out.flush()
+
+        node.create_subscription(get_message("cha_msgs/AvatarFrame"), "/rx/avatar_frame", on_frame, NEWEST_ONLY)
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 50)
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
     node.destroy_node()
     rclpy.try_shutdown()
     return 0

@@ -80,6 +80,8 @@ class StreamReceiver(Node):
             self.unsynced_since = now
         self.state = state
         if state == StreamDecoder.SYNCED:
+            self.get_logger().info(f"synced at frame {self.decoder.last_sequence}" + (
+                f" after {self.last_resync_s:.2f} s without" if self.last_resync_s is not None else ""))
             self.diagnostics.ok(state, state=state)
             self.diagnostics.publish()
         else:

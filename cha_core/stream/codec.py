@@ -32,7 +32,7 @@ from __future__ import annotations
 import lzma
 import struct
 import zlib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy import sparse
@@ -128,7 +128,7 @@ class StreamConfig:
         return max(self.dead_zone_m, 0.5 * np.sqrt(3.0) * self.residual_step_m)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "StreamConfig":
+    def from_dict(cls, values: dict) -> StreamConfig:
         """A StreamConfig from {field: value} (e.g. node parameters); unknown keys raise ValueError."""
         known = {item.name: item.type for item in fields(cls)}
         unknown = set(values) - set(known)
