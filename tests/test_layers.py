@@ -17,7 +17,7 @@ from tests.conftest import REPO
 
 SUBSTRATE = ("plotting", "config", "body", "avatar", "garments", "drive", "render", "physics", "metrics", "motion",
              "data")
-STAGES = ("selection", "hps", "recon", "separation", "recovery", "editing", "effects", "dynamics")
+STAGES = ("selection", "hps", "recon", "separation", "recovery", "editing", "effects", "dynamics", "stream")
 ROS_ONLY = ("rclpy", "cha_msgs", "rcl_interfaces", "diagnostic_msgs", "sensor_msgs", "visualization_msgs",
             "std_msgs", "builtin_interfaces", "rosgraph_msgs", "cha_ros", "cha_bench")
 

@@ -14,12 +14,14 @@ from cha_core.recon.surface import ExtractionConfig  # noqa: E402
 from cha_core.recovery import AvatarRecoveryConfig  # noqa: E402
 from cha_core.selection.streaming import SelectorConfig  # noqa: E402
 from cha_core.separation import SeparationConfig  # noqa: E402
+from cha_core.stream import StreamConfig  # noqa: E402
 from cha_ros.dynamics_node import DynamicsNode  # noqa: E402
 from cha_ros.hps_node import HpsNode  # noqa: E402
 from cha_ros.recon_node import ReconstructorNode  # noqa: E402
 from cha_ros.recovery_node import RecoveryNode  # noqa: E402
 from cha_ros.selection_node import FrameSelectorNode  # noqa: E402
 from cha_ros.separation_node import SegmenterNode  # noqa: E402
+from cha_ros.stream_sender import StreamSender  # noqa: E402
 
 NODES = {
     # node class: (config class, parameter prefix, settings the node sets itself, override, where it lands)
@@ -32,6 +34,8 @@ NODES = {
                   lambda node: node.config.inner_body.poisson_depth),
     "recovery": (RecoveryNode, AvatarRecoveryConfig, "", ("recovery.material",), ("recovery.max_iterations", 12),
                  lambda node: node.config.recovery.max_iterations),
+    "stream_sender": (StreamSender, StreamConfig, "", (), ("keyframe_interval", 10),
+                      lambda node: node.config.keyframe_interval),
     "dynamics": (DynamicsNode, AnimatorConfig, "", ("checkpoint",), ("global_opt.iterations", 3),
                  lambda node: node.animator.config.global_opt.iterations),
 }
