@@ -2,12 +2,8 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-from cha_core.motion.library import CMU_DIRECTORY
 from tests.conftest import REPO
-
-pytestmark = pytest.mark.skipif(not CMU_DIRECTORY.is_dir(), reason=f"real CMU data absent ({CMU_DIRECTORY})")
 
 
 def test_regenerated_demo_matches_the_shipped_bag(tmp_path):

@@ -21,16 +21,6 @@ torch.set_num_threads(1)
 DT = 1.0 / 30.0
 
 
-def _has_clip(name: str) -> bool:
-    from cha_core.motion.library import clip_sources
-
-    return name in clip_sources()
-
-
-needs_cmu_clip = pytest.mark.skipif(not _has_clip("cmu_131_01"),
-                                    reason="the CMU clip cmu_131_01 comes from ../shared/data, not found")
-
-
 def damaged_cloth() -> np.ndarray:
     """A grid cloth with a hole, a second floating component and one half at a quarter density."""
     vertices, _ = grid_cloth(24, 0.4, 0.0)
@@ -143,7 +133,6 @@ def test_shipped_checkpoint_records_how_it_was_made():
 
 
 @pytest.mark.slow
-@needs_cmu_clip
 def test_shipped_checkpoint_rollout_on_a_held_out_clip_and_body():
     from cha_bench.dynamics.evaluate import evaluate_rollout
     from cha_core.dynamics.sequences import build_sequences, held_out_recipe
@@ -163,7 +152,6 @@ def test_shipped_checkpoint_rollout_on_a_held_out_clip_and_body():
     assert skinning.finite and skinning.drift_mm == 0.0
 
 
-@needs_cmu_clip
 def test_tether_moves_only_vertices_beyond_their_radius_onto_it():
     anchors = np.zeros((4, 3))
     points = np.array([[0.01, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.0], [0.0, -0.04, 0.03]])

@@ -19,8 +19,7 @@ from cha_core.motion.retarget import (  # noqa: E402
                                       quaternion_slerp, retarget)
 from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS  # noqa: E402
 
-CMU_CLIP = library.CMU_DIRECTORY / "scaled_131_01.bvh"
-needs_cmu = pytest.mark.skipif(not CMU_CLIP.is_file(), reason=f"real CMU data absent ({CMU_CLIP})")
+CMU_CLIP = library.CMU_DIRECTORY / "scaled_131_01.bvh.gz"
 DEEPMIMIC_WALK = library.deepmimic_directory() / "humanoid3d_walk.txt"
 
 
@@ -60,7 +59,6 @@ def test_slerp_follows_the_great_circle_and_the_short_arc():
     assert np.degrees((halfway.inv() * euler_lerp).magnitude()) == pytest.approx(19.47, abs=0.01)
 
 
-@needs_cmu
 def test_bvh_loads_the_cmu_skeleton(cmu_source):
     assert len(cmu_source.joint_names) == 31 and cmu_source.joint_names[0] == "Hips"
     assert len(cmu_source.times) == 995
@@ -70,7 +68,6 @@ def test_bvh_loads_the_cmu_skeleton(cmu_source):
     assert 0.85 < cmu_source.root_positions[:, 1].mean() < 1.05      # y up, hips about 0.95 m high
 
 
-@needs_cmu
 def test_cmu_resamples_to_30_fps_and_tracks_the_source(cmu_source):
     clip = retarget(cmu_source, CMU_JOINT_MAP)
     assert clip.fps == 30.0 and clip.frame_count == 249
@@ -86,7 +83,6 @@ def test_cmu_resamples_to_30_fps_and_tracks_the_source(cmu_source):
     assert params.body_pose.dtype == np.float32 and params.body_pose.shape == (21, 3)
 
 
-@needs_cmu
 def test_cmu_body_faces_its_walking_direction(cmu_source):
     clip = retarget(cmu_source, CMU_JOINT_MAP)
     velocity = np.gradient(clip.transl, axis=0) * clip.fps
@@ -162,8 +158,6 @@ WALKS = ["cmu_131_01", "cmu_131_02", "deepmimic_walk", "deepmimic_backflip"]
 
 @pytest.mark.parametrize("name", WALKS)
 def test_retargeted_anny_body_follows_the_source(name, anny_body):
-    if name.startswith("cmu") and not CMU_CLIP.is_file():
-        pytest.skip(f"real CMU data absent ({CMU_CLIP})")
     _, tpose = anny_body
     clip, positions = anny_clip(name)
     # Every limb bone of anny points where the source's does, whatever the proportions.
@@ -182,8 +176,6 @@ def test_retargeted_anny_body_follows_the_source(name, anny_body):
 @pytest.mark.parametrize("name, walk_frames", [("cmu_131_01", slice(140, 181)), ("cmu_131_02", slice(70, 281)),
                                                ("deepmimic_walk", slice(None))])
 def test_walking_arms_hang_with_plausible_shoulder_rotations(name, walk_frames):
-    if name.startswith("cmu") and not CMU_CLIP.is_file():
-        pytest.skip(f"real CMU data absent ({CMU_CLIP})")
     clip, positions = anny_clip(name)
     pose = clip.body_pose[walk_frames]
     for side, sign in (("left", -1.0), ("right", 1.0)):
@@ -211,8 +203,7 @@ def test_walking_arms_hang_with_plausible_shoulder_rotations(name, walk_frames):
 def test_library_lists_and_sorts_clips(capsys):
     names = library.list_clips()
     assert sum(name.startswith("deepmimic_") for name in names) == 15
-    if CMU_CLIP.is_file():
-        assert "cmu_131_01" in names
+    assert {"cmu_131_01", "cmu_131_02"} <= set(names)
     assert library.main(["list"]) == 0
     rows = [line.split() for line in capsys.readouterr().out.splitlines()[1:]]
     speeds = [float(row[3]) for row in rows]
@@ -237,3 +228,14 @@ def test_hinge_axis_and_twist_put_the_flexion_axis_on_the_source_elbow():
     assert np.allclose(aligned @ bone, down, atol=1e-12)
     assert np.allclose(aligned @ np.array([0.0, -1.0, 0.0]), axis, atol=1e-12)
     assert np.allclose(twist_to_hinge(np.eye(3), bone, down, None), np.eye(3))
+
+
+def test_bvh_reads_a_compressed_file_as_its_text(cmu_source, tmp_path):
+    import gzip
+
+    plain = tmp_path / "scaled_131_01.bvh"
+    plain.write_bytes(gzip.decompress(CMU_CLIP.read_bytes()))
+    source = load_bvh(plain)
+    assert source.joint_names == cmu_source.joint_names
+    np.testing.assert_array_equal(source.root_positions, cmu_source.root_positions)
+    np.testing.assert_array_equal(source.rotations, cmu_source.rotations)

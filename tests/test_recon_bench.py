@@ -14,16 +14,13 @@ from cha_core.avatar.body_avatar import make_body_avatar
 from cha_core.body.kinematics import axis_angle_to_matrix
 from cha_core.data.subjects import a_pose_params
 from cha_bench.recon.bench import NormalCache, coarse_for, frame_choice, pose_sparse
-from cha_bench.recon.samba import (SAMBA_DIR, FitConfig, PoseModel, area_sample, fit_pose, keyframe_choice,
+from cha_bench.recon.samba import (FitConfig, PoseModel, area_sample, fit_pose, keyframe_choice,
                                    load_samba, lowered_arms, pool_frames, robust_distance, samba_frames,
                                    scan_labels)
 from cha_core.recon.frames import KeyframeBatch
 from cha_core.recon.model import NormalNet, NormalNetConfig
 from cha_core.recon.surface import ExtractionConfig
 from cha_core.render import CLASS_IDS, vertex_normals
-
-needs_samba = pytest.mark.skipif(not SAMBA_DIR.is_dir(), reason=f"samba meshes not found at {SAMBA_DIR}")
-
 
 def test_coarse_grid_of_each_sweep_resolution_is_valid():
     assert [coarse_for(r) for r in (64, 128, 256, 384, 16, 96)] == [32, 32, 32, 48, 16, 48]
@@ -113,17 +110,23 @@ def test_scan_labels_split_dress_from_skin_by_the_gap_to_the_body():
     assert scan_labels(scan, body, 0.02).tolist() == [CLASS_IDS["skin"], CLASS_IDS["dress"]]
 
 
-@needs_samba
-def test_samba_meshes_load_watertight_in_metres():
-    frames = samba_frames()
-    assert len(frames) == 35 and frames[:3] == [0, 5, 10]
-    vertices, faces = load_samba(frames[0])
-    assert vertices.shape == (9971, 3) and faces.shape == (19938, 3)
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    assert (np.unique(edges, axis=0, return_counts=True)[1] == 2).all()
-    assert 1.6 < np.ptp(vertices[:, 1]) < 1.9 and vertices[:, 1].min() > -0.1
-    volume = np.einsum("ij,ij->i", vertices[faces[:, 0]], np.cross(vertices[faces[:, 1]], vertices[faces[:, 2]]))
-    assert volume.sum() / 6.0 > 0.03  # outward-oriented, roughly a person's volume (m^3)
+def test_samba_frames_and_meshes_load_from_a_directory_in_file_order(tmp_path):
+    """The loader reads mesh_NNNN.obj files as written (no merging or reordering): here two
+    icospheres standing in for the samba meshes, which only the benchmark reads from ../shared."""
+    import trimesh
+
+    spheres = {frame: trimesh.creation.icosphere(subdivisions=2, radius=0.5 + 0.1 * index)
+               for index, frame in enumerate((10, 0, 5))}
+    for frame, sphere in spheres.items():
+        sphere.export(tmp_path / f"mesh_{frame:04d}.obj")
+    (tmp_path / "notes.txt").write_text("not a mesh")
+    assert samba_frames(tmp_path) == [0, 5, 10]
+    for frame, sphere in spheres.items():
+        vertices, faces = load_samba(frame, tmp_path)
+        assert vertices.dtype == np.float64 and faces.dtype == np.int64
+        np.testing.assert_allclose(vertices, sphere.vertices, atol=1e-6)
+        np.testing.assert_array_equal(faces, sphere.faces)
+    assert samba_frames(tmp_path / "absent") == []
 
 
 def test_body_fit_recovers_a_posed_body_from_a_turned_start(one_torch_thread):

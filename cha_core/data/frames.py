@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cha_core.motion.library import list_clips, load_clip
+from cha_core.motion.library import load_clip
 from cha_core.body.smplx_layout import SmplxParams
 from cha_core.data.subjects import Subject, a_pose_params, tpose_joints
 from cha_core.drive.poser import AvatarPoser
@@ -37,18 +37,12 @@ class PoseSample:
     params: SmplxParams
 
 
-def available_clips(names: tuple[str, ...] = UPRIGHT_CLIPS) -> list[str]:
-    """The given clips that exist on this machine (CMU clips need ../shared/data)."""
-    present = set(list_clips())
-    return [name for name in names if name in present]
-
-
 def sample_poses(rng: np.random.Generator, subject: Subject, count: int,
                  clips: list[str] | None = None) -> list[PoseSample]:
     """The A-pose, then `count` random frames of random clips retargeted to the subject's body."""
-    clips = available_clips() if clips is None else clips
+    clips = list(UPRIGHT_CLIPS) if clips is None else clips
     if count > 0 and not clips:
-        raise ValueError("no motion clips available to pose the subject")
+        raise ValueError("no motion clips given to pose the subject")
     poses = [PoseSample("a-pose", -1, a_pose_params())]
     rest_joints = tpose_joints(subject.avatar)
     loaded = {}

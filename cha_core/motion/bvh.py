@@ -6,6 +6,7 @@ position channels replace the joint's rest offset. End Sites are not joints.
 """
 from __future__ import annotations
 
+import gzip
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +22,8 @@ def load_bvh(path: str | Path, units_to_metres: float = 1.0, axes: np.ndarray | 
     """Read a BVH file.
 
     Args:
-        path: the .bvh file.
-        units_to_metres: metres per file unit (the CMU clips in shared/data are in metres).
+        path: the .bvh file, or a gzip-compressed one (.bvh.gz).
+        units_to_metres: metres per file unit (the CMU clips in cha_core/motion/data are in metres).
         axes: (3, 3) rotation taking file coordinates to SMPL-X axes (x left, y up,
             z forward); None is the identity (y-up files whose rest pose faces +z).
         name: clip name; defaults to the file stem.
@@ -31,7 +32,8 @@ def load_bvh(path: str | Path, units_to_metres: float = 1.0, axes: np.ndarray | 
     """
     path = Path(path)
     axes = np.eye(3) if axes is None else np.asarray(axes, np.float64)
-    tokens = path.read_text().split()
+    text = gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
+    tokens = text.split()
     if not tokens or tokens[0] != "HIERARCHY":
         raise ValueError(f"{path}: not a BVH file (no HIERARCHY)")
     names: list[str] = []

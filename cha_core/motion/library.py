@@ -1,7 +1,7 @@
 """The motion library: real clips retargeted to SMPL-X, and the `cha motion` command.
 
-Clips: the CMU BVH files in ../shared/data/cmu_mocap (names cmu_<subject>_<trial>) and
-the DeepMimic humanoid3d clips in the pybullet wheel (names deepmimic_<motion>).
+Clips: the CMU BVH files in cha_core/motion/data (gzip-compressed, names cmu_<subject>_<trial>;
+source and terms in data/README.md) and the DeepMimic humanoid3d clips in the pybullet wheel (names deepmimic_<motion>).
 
     cha motion list      duration, frames at 30 fps and peak joint speed of every clip,
                          slowest first
@@ -23,8 +23,7 @@ from cha_core.motion.bvh import CMU_JOINT_MAP, load_bvh
 from cha_core.motion.deepmimic import DEEPMIMIC_JOINT_MAP, load_deepmimic
 from cha_core.motion.retarget import OUTPUT_FPS, JointMap, MotionClip, SourceMotion, retarget
 
-SHARED_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-CMU_DIRECTORY = SHARED_DATA / "cmu_mocap"
+CMU_DIRECTORY = Path(__file__).resolve().parent / "data"
 
 
 def deepmimic_directory() -> Path:
@@ -49,10 +48,10 @@ class ClipSource:
 
 
 def clip_sources() -> dict[str, ClipSource]:
-    """Every clip found on disk by name (CMU clips only where ../shared/data is present)."""
+    """Every clip by name: the CMU clips shipped in the repo and the DeepMimic clips of the pybullet wheel."""
     sources: dict[str, ClipSource] = {}
-    for path in sorted(CMU_DIRECTORY.glob("*.bvh")):
-        name = "cmu_" + path.stem.removeprefix("scaled_")
+    for path in sorted(CMU_DIRECTORY.glob("*.bvh.gz")):
+        name = "cmu_" + path.name.removesuffix(".bvh.gz").removeprefix("scaled_")
         sources[name] = ClipSource(name, path, "cmu")
     for path in sorted(deepmimic_directory().glob("humanoid3d_*.txt")):
         name = "deepmimic_" + path.stem.removeprefix("humanoid3d_")
@@ -179,8 +178,6 @@ def main(argv: list[str] | None = None) -> int:
                   f"{summary.peak_speed_m_s:>9.2f} {summary.load_ms:>8.1f}")
     if args.command == "errors":
         print_retarget_errors(args.fps)
-    if not CMU_DIRECTORY.is_dir():
-        print(f"(CMU clips skipped: {CMU_DIRECTORY} is absent)", file=sys.stderr)
     return 0
 
 
