@@ -1,3 +1,9 @@
 """Benchmarks and evaluation of every stage (`cha bench NAME`), apart from the runtime code in
 cha_core and cha_ros. One module or sub-package per stage; shared table printer, plot helper
-and result cache in `cha_bench.common`."""
+and result cache in `cha_bench.common`.
+
+Only benchmarks read data from outside the repo: the optional evaluation data in SHARED_DATA
+(../shared/data beside the repository), and each says so when it is absent."""
+from pathlib import Path
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

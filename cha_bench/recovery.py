@@ -45,11 +45,12 @@ import pymeshlab
 import torch
 import trimesh
 
+from cha_bench import SHARED_DATA
 from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges
 from cha_core.recovery.rest_state import RecoveryConfig, RecoveryResult, recover_rest_state
 from cha_core.garments.geometry import largest_component, smooth_field, triangle_quality, vertex_normals
 
-SAMBA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "vlasic_samba"
+SAMBA = SHARED_DATA / "vlasic_samba"
 UP = np.array([0.0, 1.0, 0.0])
 HANGING_TYPES = ("skirt", "dress")
 """make_garment's lofted skirts keep their ease at the waist, so nothing on the body holds them up
@@ -300,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
             scan = trimesh.load(SAMBA / "mesh_0000.obj", process=False)
             decimation_rows += _decimation_rows("samba scan", np.asarray(scan.vertices, np.float64),
                                                 np.asarray(scan.faces, np.int64), args.budgets, args.samples)
+        else:
+            print(f"\nsamba data not found at {SAMBA}: the samba scan's decimation rows are left out")
         from cha_core.avatar.body_avatar import make_body_avatar
         from cha_core.garments import make_garment
 

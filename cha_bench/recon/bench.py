@@ -398,6 +398,9 @@ def main(argv: list[str] | None = None) -> int:
     image_size = torch.load(Path(args.weights) / "implicit.pt", map_location="cpu",
                             weights_only=False)["recipe"]["prepare"]["image_size"]
     normals = NormalCache(reconstructors["attention"].normal_net)
+    if args.samba and not Path(args.samba).is_dir():
+        print(f"samba meshes not found at {args.samba}: the samba rows are left out")
+        args.samba = ""
     if not args.data and not args.samba:
         raise SystemExit("nothing to bench: --data and --samba are both empty")
     with Renderer() as renderer:

@@ -31,6 +31,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from cha_bench import SHARED_DATA
 from cha_core.avatar.model import Avatar
 from cha_core.body.anny_backend import AnnyBody
 from cha_core.avatar.body_avatar import make_body_avatar
@@ -41,7 +42,7 @@ from cha_core.data.subjects import a_pose_params
 from cha_core.recon.skinning import BodySkinWeights, blend_transforms, skin_points
 from cha_core.render import CLASS_IDS, AppearanceSampler, Camera, Mesh, Renderer, vertex_normals
 
-SAMBA_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "vlasic_samba"
+SAMBA_DIR = SHARED_DATA / "vlasic_samba"
 
 
 def samba_frames(directory: str | Path = SAMBA_DIR) -> list[int]:
