@@ -199,17 +199,23 @@ def test_garments_on_threads_step_exactly_as_one_after_the_other():
         ClothDynamics(garment_threads=0)
 
 
-def test_speed_timing_of_tshirt_and_pants_at_a_vertex_count():
+def test_outfit_motion_resamples_tshirt_and_pants_to_a_vertex_count():
+    """The speed benchmark's input: fewer vertices are a subset of the garment's own, more add
+    edge midpoints to all of them; the skinned frames follow the same points. (Its timings are
+    the benchmark's output, `cha bench dynamics`, not asserted here.)"""
+    from scipy.spatial import cKDTree
+
     from cha_bench.dynamics.timing import outfit_motion, time_dynamics
 
-    for count in (1200, 10000):  # down- and upsampled from the ~8.7k native vertices
-        motion = outfit_motion(count, frames=6)
+    motions = {count: outfit_motion(count, frames=6) for count in (1200, 10000)}  # the native outfit has ~8.7k
+    for count, motion in motions.items():
         assert motion.vertex_count == count and motion.names == ("pants", "tshirt")
         assert all(skinned.shape == (6, len(rest), 3) for rest, skinned in zip(motion.rest, motion.skinned))
         assert all(np.all(np.isfinite(skinned)) for skinned in motion.skinned)
-    report = time_dynamics(ClothDynamics(), motion, threads=1, warmup=1)
+    for garment in range(2):
+        fewer, more = (motions[count] for count in (1200, 10000))
+        distance, index = cKDTree(more.rest[garment]).query(fewer.rest[garment])
+        assert distance.max() == 0.0 and len(set(index)) == len(index)
+        np.testing.assert_array_equal(fewer.skinned[garment], more.skinned[garment][:, index])
+    report = time_dynamics(ClothDynamics(), motions[10000], threads=1, warmup=1)
     assert report.vertices == 10000 and report.frames == 3 and report.garment_threads == 1
-    parts = report.body_ms + report.features_ms + report.network_ms + report.projection_ms
-    assert 0.8 * report.ms_per_frame < parts <= report.ms_per_frame  # one after the other: the parts add up
-    threaded = time_dynamics(ClothDynamics(garment_threads=2), motion, threads=1, warmup=1)
-    assert threaded.garment_threads == 2 and threaded.ms_per_frame > 0
