@@ -174,15 +174,23 @@ def test_cholmod_and_superlu_agree_on_definiteness_and_the_newton_step(capfd):
     assert "CHOLMOD" not in capfd.readouterr().out  # the expected not-positive-definite warning is captured
 
 
-def test_cholmod_and_superlu_solves_take_the_same_path():
-    results = {}
+def test_cholmod_and_superlu_solves_reach_the_same_answer():
+    """The two factorisations round differently, so the Newton iterations and line searches may
+    take different paths (iteration counts differ between machines); what the method guarantees is
+    the answer: each frame stops within `tolerance` (residual acceleration |∇E|/m) of the frame's
+    minimiser, whose incremental potential has a Hessian of at least M/dt², so within tolerance·dt²
+    of it in position. Two such answers differ by at most twice that per frame; a frame's error
+    enters the next frame's inertial target x + dt·v at most three times over."""
+    tolerance, frames, dt = 1e-6, 3, 1 / 30
+    states = {}
     for backend in ("cholmod", "superlu"):
-        state, history, _, _ = drape(SolverConfig(tolerance=1e-6, linear_solver=backend), frames=3, cells=6)
-        results[backend] = state, [(s.iterations, s.factorisations, s.projected_factorisations) for s in history]
-    (cholmod, cholmod_counts), (superlu, superlu_counts) = results["cholmod"], results["superlu"]
-    assert cholmod_counts == superlu_counts
-    assert sum(projected for _, _, projected in cholmod_counts) < sum(all_ for _, all_, _ in cholmod_counts)
-    assert float((cholmod.x_current - superlu.x_current).abs().max()) < 1e-9
+        state, history, _, _ = drape(SolverConfig(tolerance=tolerance, linear_solver=backend), frames=frames, cells=6)
+        assert all(stats.converged and stats.residual <= tolerance for stats in history)
+        # where the exact Hessian is positive definite it is used (not only its projection)
+        assert sum(stats.projected_factorisations for stats in history) < sum(stats.factorisations for stats in history)
+        states[backend] = state
+    bound = 2.0 * tolerance * dt**2 * sum(3.0**frame for frame in range(frames))
+    assert float((states["cholmod"].x_current - states["superlu"].x_current).abs().max()) < bound
 
 
 def test_an_indefinite_exact_matrix_falls_back_to_the_projected_one():
