@@ -271,7 +271,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.frames < 2:
         parser.error("--frames must be >= 2")
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     import torch
     from tqdm import tqdm
 

@@ -34,7 +34,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -277,7 +276,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip", nargs="*", default=[], choices=["synthetic", "samba", "decimation"])
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     config = RecoveryConfig()
 
     if "synthetic" not in args.skip:

@@ -32,6 +32,9 @@ TARGET_MS_512 = 50.0
 
 def anny_scene() -> list[Mesh]:
     """Body (skin) and torso shell (upper garment) in the world frame, y up, facing +z."""
+    from cha_core.body.anny_backend import anny_cache_dir
+
+    anny_cache_dir()
     import anny  # heavy import (torch model), only needed here
 
     model = anny.Anny()

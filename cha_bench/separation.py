@@ -20,7 +20,6 @@ mesh's silhouette is exact. "2D network" is the network's own per-pixel score on
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,7 +222,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     import torch
 
     torch.set_num_threads(max(1, args.threads))

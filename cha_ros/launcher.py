@@ -24,6 +24,11 @@ or by Ctrl-C/SIGTERM, 1 when a required node failed, 124 when --timeout expired.
 
 The environment defaults to ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the Fast DDS
 profile config/fastdds.xml (both only when not set already).
+
+Paths: the graph file and --bag are taken relative to the current directory (the graph also as
+a name in config/); the nodes run in the repository, so relative paths inside the graph, its
+params files and --set values (bags/demo_avatar.npz, out/demo.rrd) resolve against the repo,
+and `cha launch` works from any directory.
 """
 from __future__ import annotations
 
@@ -73,12 +78,14 @@ class ProcessGraph:
 
     def __init__(self, specs: list[ProcessSpec], env: dict[str, str] | None = None,
                  output: IO[str] | None = None, log_dir: Path | None = None,
-                 colour: bool | None = None, grace_s: float = 2.0, stop_grace_s: float = STOP_GRACE_S):
+                 colour: bool | None = None, grace_s: float = 2.0, stop_grace_s: float = STOP_GRACE_S,
+                 cwd: Path | None = None):
         names = [spec.name for spec in specs]
         if len(set(names)) != len(names):
             raise ValueError(f"process names must be unique: {names}")
         self.specs = specs
         self.env = env
+        self.cwd = cwd
         self.output = output or sys.stdout
         self.log_dir = log_dir
         self.colour = self.output.isatty() if colour is None else colour
@@ -124,7 +131,7 @@ class ProcessGraph:
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
         for index, spec in enumerate(self.specs):
-            process = subprocess.Popen(spec.argv, env=self.env, stdout=subprocess.PIPE,
+            process = subprocess.Popen(spec.argv, env=self.env, cwd=self.cwd, stdout=subprocess.PIPE,
                                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                        start_new_session=True)
             self.processes[spec.name] = process
@@ -322,13 +329,14 @@ def main(argv: list[str] | None = None) -> int:
         graph_path = CONFIG_DIR / options.graph
     try:
         graph = yaml.safe_load(graph_path.read_text()) or {}
-        specs = build_specs(graph, bag=options.bag, camera_topic=options.camera_topic,
+        bag = str(Path(options.bag).resolve()) if options.bag else None
+        specs = build_specs(graph, bag=bag, camera_topic=options.camera_topic,
                             namespace=options.namespace, overrides=options.overrides)
     except (OSError, ValueError, yaml.YAMLError) as error:
         print(f"cha launch: {error}", file=sys.stderr)
         return 2
     runner = ProcessGraph(specs, env=graph_environment(), log_dir=options.log_dir,
-                          grace_s=float(graph.get("grace_s", 2.0)))
+                          grace_s=float(graph.get("grace_s", 2.0)), cwd=REPO)
     previous = {signum: signal.signal(signum, lambda *_: runner.request_stop())
                 for signum in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -4,8 +4,11 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export ANNY_CACHE_DIR=$PWD/.cache/anny
+started=$SECONDS
 .venv/bin/python -m pytest "$@"
 rc=$?
+elapsed=$((SECONDS - started))
+echo "tests took $((elapsed / 60)) min $((elapsed % 60)) s (exit $rc)"
 if [ "$rc" = 5 ]; then
   echo "pytest collected no tests: treating as failure" >&2
   exit 1

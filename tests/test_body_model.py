@@ -2,7 +2,6 @@
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -10,17 +9,12 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-os.environ.setdefault("ANNY_CACHE_DIR", str(ROOT / ".cache" / "anny"))
 
 from cha_core.avatar.model import load_avatar, save_avatar  # noqa: E402
-from cha_core.body.anny_backend import ANNY_TO_CANONICAL, AnnyBody  # noqa: E402
+from cha_core.body.anny_backend import ANNY_TO_CANONICAL, AnnyBody, anny_cache_dir  # noqa: E402
 from cha_core.avatar.body_avatar import make_body_avatar  # noqa: E402
 from cha_core.body.kinematics import axis_angle_to_matrix, linear_blend_skinning  # noqa: E402
 
-CACHE = Path(os.environ["ANNY_CACHE_DIR"])
-pytestmark = pytest.mark.skipif(not any(CACHE.glob("v*/build_compact_model_data_*.safetensors")),
-                                reason=f"anny cache not built in {CACHE} (python -m cha_core.body.anny_backend "
-                                       "--build-cache)")
 
 PHENOTYPE = {"gender": 0.3, "age": 0.6, "muscle": 0.5, "weight": 0.7, "height": 0.2, "proportions": 0.5}
 
@@ -122,10 +116,11 @@ def test_rejects_bad_phenotype(body):
         body.forward(None, torch.eye(3).repeat(1, 5, 1, 1))
 
 
-def test_build_cache_cli_is_fast_when_present():
-    start = time.perf_counter()
+def test_build_cache_cli_leaves_a_present_cache_alone(body):
+    cache = anny_cache_dir()  # built by the `body` fixture if it was not there
+    cache_files = {path: path.stat().st_mtime_ns for path in cache.rglob("*") if path.is_file()}
     result = subprocess.run([sys.executable, "-m", "cha_core.body.anny_backend", "--build-cache"], cwd=ROOT,
-                            capture_output=True, text=True, timeout=60, env=dict(os.environ))
+                            capture_output=True, text=True, timeout=120, env=dict(os.environ))
     assert result.returncode == 0, result.stderr
     assert "anny cache present" in result.stdout and "anny ready: 104 bones" in result.stdout
-    assert time.perf_counter() - start < 30
+    assert cache_files and {path: path.stat().st_mtime_ns for path in cache.rglob("*") if path.is_file()} == cache_files

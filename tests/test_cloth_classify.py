@@ -1,10 +1,8 @@
 """Multi-frame joint classification (Eq. 8): exact label maps, noisy maps, cleanup, garment regions."""
-import os
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.separation.classify import (CLASS_COUNT, ClassifyConfig, KeyframeView, classify_mesh, face_labels,
                                           garment_regions, label_vertices, one_hot_probabilities, pose_into_keyframes,

@@ -1,11 +1,9 @@
 """Inner body: reconstructed head + body-model body, screened Poisson, nearest-point skinning."""
-import os
 
 import numpy as np
 import pytest
 import trimesh
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.separation.inner_body import InnerBodyConfig, build_inner_body, head_vertices
 from cha_core.data.subjects import make_subject

@@ -1,6 +1,5 @@
 """Static cloth recovery (Eq. 9–13): wrinkles removed, the garment kept outside the body, noisy
 meshes cleaned and kept finite, bad inputs rejected."""
-import os
 from dataclasses import replace
 
 import numpy as np
@@ -129,11 +128,7 @@ def test_bad_inputs_are_rejected():
         RecoveryConfig(material="steel").validate()
 
 
-ANNY_CACHE = os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(not os.path.isdir(ANNY_CACHE), reason="anny cache (.cache/anny) not built")
 def test_wrinkled_data_engine_tshirt_loses_its_wrinkle_energy():
     from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges

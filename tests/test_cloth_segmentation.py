@@ -1,11 +1,9 @@
 """2D clothing segmentation: network, crops, augmentation, metrics, a few training steps, the shipped model."""
-import os
 
 import numpy as np
 import pytest
 import torch
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.separation.segmentation import (CLASS_COUNT, DEFAULT_WEIGHTS, AugmentConfig, Segmenter,
                                               SegmentationNet, SegmentationNetConfig, SegTrainConfig, SegTrainer,

@@ -1,14 +1,12 @@
 """The separation and recovery stages end to end on a data-engine subject: garments found, typed,
 layered and close to the true garments; inner body closed; rest-state garments remeshed,
 smoother and clear of the body. Plus the outfit-exclusion rule and garment typing on every template."""
-import os
 from dataclasses import replace
 
 import numpy as np
 import pytest
 import trimesh
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_bench.recovery import bunch_wrinkles
 from cha_core.separation.classify import CLASS_COUNT, GarmentRegion, exclusive_outfit_scores, one_hot_probabilities

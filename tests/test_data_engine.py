@@ -1,10 +1,8 @@
 """Synthetic data engine: recon/seg/dynamics sets generate, reload, agree with themselves, repeat."""
-import os
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.data import (DynamicsConfig, DynamicsDataset, FrameSetConfig, ReconDataset,  # noqa: E402
                            SegDataset, SubjectConfig, generate_dynamics, generate_frame_set, item_seed)

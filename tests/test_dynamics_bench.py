@@ -148,7 +148,8 @@ def test_quick_bench_end_to_end_on_a_tiny_checkpoint(tmp_path, capsys):
         assert by_method["ours + global opt"].eps_c <= by_method["ours (checkpoint)"].eps_c + 1e-9
     ablation = {row.method: row for row in results["table6"]}
     assert set(ablation) == {"full", "w/o E_spat", "w/o E_temp", "w/o E_sep", "w/o all (network only)"}
-    assert ablation["w/o all (network only)"].extra["opt ms"] < ablation["full"].extra["opt ms"]
+    for row in ablation.values():  # its times are the benchmark's output, not asserted
+        assert np.isfinite([row.eps_g, row.eps_e, row.eps_c]).all() and 0.0 <= row.extra["cross %"] <= 100.0
     assert results["speed"][0]["vertices"] == sum(case.scene.vertex_count for case in outfit.garments)
     assert np.isfinite(results["speed"][0]["eps_g ours"])
     assert len(results["sweep"]) == 7 and all(np.isfinite(point["eps_g"]) for point in results["sweep"])

@@ -1,10 +1,8 @@
 """Garment templates: mesh quality, clearance from the body, layering, skinning, sizes, materials."""
-import os
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.garments import (GARMENT_TYPES, HOOD_RANGES, MATERIAL_PRESETS, GarmentBody,  # noqa: E402
                                GarmentSize, make_garment, sample_material)

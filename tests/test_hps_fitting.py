@@ -1,12 +1,10 @@
 """Keypoint fitting of the body model (cha_core.hps.fitting): mapping, kinematics, recovery, warm start."""
-import os
 
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS  # noqa: E402
 from cha_core.hps.fitting import (FIT_LANDMARKS, LANDMARK_INDEX, MEDIAPIPE_LANDMARKS, FitConfig,  # noqa: E402

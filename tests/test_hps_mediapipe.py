@@ -1,11 +1,9 @@
 """MediaPipe HPS backend (cha_core.hps.mediapipe_backend) on rendered frames with known ground truth."""
 import importlib.util
-import os
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.hps import CAMERA_PINHOLE, CAMERA_WEAK_PERSPECTIVE  # noqa: E402
 from cha_core.hps.fitting import mpjpe_mm  # noqa: E402

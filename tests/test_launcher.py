@@ -174,9 +174,11 @@ def test_bag_replayed_through_graph_is_recorded(tmp_path, ros_env):
         writer.write_message("/echo", String(data=f"e{index}"), index * 40_000_000 + 1)
     writer.close()
     recorded = tmp_path / "recorded"
-    result = subprocess.run([PY, "-m", "cha_ros.cli", "launch", "graph_test_echo.yaml", "--bag", str(source),
+    # from another directory: the graph is found in config/, the --bag path is the caller's
+    result = subprocess.run([PY, "-m", "cha_ros.cli", "launch", "graph_test_echo.yaml", "--bag", "source",
                              "--set", f"recorder.output={recorded}", "--timeout", "60"],
-                            cwd=REPO, env=ros_env, capture_output=True, text=True, timeout=90)
+                            cwd=tmp_path, env=dict(ros_env, PYTHONPATH=str(REPO)), capture_output=True, text=True,
+                            timeout=90)
     assert result.returncode == 0, result.stdout[-3000:]
     assert "[bag_player]" in result.stdout and "[recorder]" in result.stdout
     reader = BagReader(recorded)
@@ -190,3 +192,26 @@ def test_bag_replayed_through_graph_is_recorded(tmp_path, ros_env):
     # With --bag the recorder runs on the player's /clock: log times are bag times.
     echo_times = [log_time for topic, _, log_time, _ in messages if topic == "/echo"]
     assert abs(echo_times[-1] - echo_times[0] - 14 * 40_000_000) < 20_000_000
+
+
+def test_graph_paths_resolve_against_the_repo_from_any_directory(tmp_path, ros_env):
+    """A graph file next to the caller naming the repo's bags/demo by its relative path, launched
+    from outside the repo without ANNY_CACHE_DIR: the nodes find the bag, and anny's cache is the repo's."""
+    graph = {"grace_s": 1.0, "nodes": [
+        {"name": "bag_player", "module": "cha_ros.bag_player", "exit_ends_graph": True,
+         "params": {"bag": "bags/demo", "topics": ["/recorded/body_params"], "duration_s": 1.0,
+                    "start_delay_s": 0.5, "wait_for_subscribers": ["/recorded/body_params"]}},
+        {"name": "recorder", "module": "cha_ros.recorder",
+         "params": {"topics": ["/recorded/body_params"], "output": str(tmp_path / "recorded")}}]}
+    (tmp_path / "graph.yaml").write_text(yaml.safe_dump(graph))
+    env = {key: value for key, value in ros_env.items() if key != "ANNY_CACHE_DIR"}
+    result = subprocess.run([PY, "-m", "cha_ros.cli", "launch", "graph.yaml", "--timeout", "60"], cwd=tmp_path,
+                            env=dict(env, PYTHONPATH=str(REPO)), capture_output=True, text=True, timeout=90)
+    assert result.returncode == 0, result.stdout[-3000:]
+    recorded = [topic for topic, _, _, _ in BagReader(tmp_path / "recorded").messages()]
+    assert recorded and set(recorded) == {"/recorded/body_params"}
+    cache = subprocess.run([PY, "-c", "from cha_core.body.anny_backend import anny_cache_dir; anny_cache_dir(); "
+                                      "from anny.paths import get_anny_cache_path; print(get_anny_cache_path())"],
+                           cwd=tmp_path, env=dict(env, PYTHONPATH=str(REPO)), capture_output=True, text=True, timeout=60)
+    assert cache.returncode == 0, cache.stderr
+    assert Path(cache.stdout.strip()).resolve() == (REPO / ".cache" / "anny").resolve()

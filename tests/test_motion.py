@@ -2,14 +2,11 @@
 from __future__ import annotations
 
 import functools
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
 
 from cha_core.motion import library  # noqa: E402
 from cha_core.motion.bvh import CMU_JOINT_MAP, load_bvh  # noqa: E402

@@ -1,7 +1,6 @@
 """Reference implicit solver: exact free fall, convergence to the stated tolerance, Newton and
 L-BFGS agreement, contact with a sphere, previous-frame correspondence, body stages for a fast
 limb, and a T-shirt from cha_core.garments settling on the anny body."""
-import os
 
 import numpy as np
 import pytest
@@ -204,10 +203,6 @@ def test_an_indefinite_exact_matrix_falls_back_to_the_projected_one():
         SolverConfig(linear_solver="cg").validate()
 
 
-ANNY_CACHE = os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
-
-
-@pytest.mark.skipif(not os.path.isdir(ANNY_CACHE), reason="anny cache (.cache/anny) not built")
 def test_tshirt_settles_on_the_anny_body():
     from cha_core.avatar.body_avatar import make_body_avatar
     from cha_core.garments import make_garment

@@ -1,13 +1,10 @@
 """`cha bench recon` helpers: grid choice, sparse LBS posing back, keyframe choice, the normal
 cache, the samba meshes and the body fit that stands in for their missing body model."""
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "anny"))
 
 from cha_core.body.anny_backend import AnnyBody
 from cha_core.avatar.body_avatar import make_body_avatar

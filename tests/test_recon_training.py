@@ -1,13 +1,11 @@
 """Reconstruction training on a tiny generated recon set: both stages lower their loss, the
 checkpoint resumes, and the trained networks reconstruct a closed, skinned canonical mesh."""
-import os
 
 import numpy as np
 import pytest
 import torch
 import trimesh
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.data import FrameSetConfig, SubjectConfig, generate_frame_set  # noqa: E402
 from cha_core.recon.dataset import PrepareConfig, SubjectCache, prepare_set  # noqa: E402

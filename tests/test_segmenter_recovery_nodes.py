@@ -5,7 +5,6 @@ malformed messages are dropped with an ERROR on /diagnostics while the nodes kee
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 
@@ -14,7 +13,6 @@ import pytest
 import trimesh
 import yaml
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from conftest import REPO, spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402

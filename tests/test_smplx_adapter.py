@@ -1,23 +1,13 @@
 """SMPL-X -> anny adapter: poses in SMPL-X convention give the expected joint positions."""
-import os
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-os.environ.setdefault("ANNY_CACHE_DIR", str(ROOT / ".cache" / "anny"))
-
-from cha_core.avatar.model import load_avatar, save_avatar  # noqa: E402
-from cha_core.body.kinematics import Skeleton, axis_angle_to_matrix  # noqa: E402
-from cha_core.body.smplx_adapter import (SmplxAdapter, SmplxPoseBatch, smplx_joint_positions,  # noqa: E402
+from cha_core.avatar.model import load_avatar, save_avatar
+from cha_core.body.kinematics import Skeleton, axis_angle_to_matrix
+from cha_core.body.smplx_adapter import (SmplxAdapter, SmplxPoseBatch, smplx_joint_positions,
                                          smplx_to_bone_rotations)
-from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS, SMPLX_BODY_PARENTS  # noqa: E402
-
-CACHE = Path(os.environ["ANNY_CACHE_DIR"])
-pytestmark = pytest.mark.skipif(not any(CACHE.glob("v*/build_compact_model_data_*.safetensors")),
-                                reason=f"anny cache not built in {CACHE}")
+from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS, SMPLX_BODY_PARENTS
 
 J = {name: index for index, name in enumerate(SMPLX_BODY_JOINTS)}
 

@@ -29,7 +29,6 @@ the prediction's seconds.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -392,7 +391,6 @@ def samba_rows(args, renderer: Renderer, reconstructors: dict[str, Reconstructor
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     torch.set_num_threads(max(1, args.threads))
     reconstructors = {fusion: Reconstructor.shipped(fusion, args.weights) for fusion in ("attention", "average")}
     image_size = torch.load(Path(args.weights) / "implicit.pt", map_location="cpu",

@@ -18,6 +18,8 @@ the rest pose as reference (``anny.utils.kinematics.forward_kinematic``).
 
 ``python -m cha_core.body.anny_backend --build-cache`` builds anny's model cache in
 ``ANNY_CACHE_DIR`` (about 2-3 minutes and ~830 MB on a fresh machine; seconds when present).
+Unset, ``ANNY_CACHE_DIR`` defaults to the repository's ``.cache/anny`` (REPO_ANNY_CACHE) in every
+process that loads anny through this module, whatever its working directory.
 """
 from __future__ import annotations
 
@@ -39,12 +41,21 @@ ANNY_TO_CANONICAL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]
 DEFAULT_SKIN_INFLUENCES = 8
 """Bones kept per vertex: anny stores 9, the 9th weighs at most 0.001."""
 
+REPO_ANNY_CACHE = Path(__file__).resolve().parents[2] / ".cache" / "anny"
+
+
+def anny_cache_dir() -> Path:
+    """The cache anny will use: ANNY_CACHE_DIR, set to REPO_ANNY_CACHE when unset. anny reads the
+    variable when it is first imported, so call this before importing it."""
+    return Path(os.environ.setdefault("ANNY_CACHE_DIR", str(REPO_ANNY_CACHE)))
+
 
 def load_anny(dtype: torch.dtype = torch.float64):
     """anny's default full-body model (rig "anny", 104 bones, 13,718 vertices) from the cache.
 
-    The cache directory is ``ANNY_CACHE_DIR`` (read by anny when it is imported).
+    The cache directory is anny_cache_dir().
     """
+    anny_cache_dir()
     import anny
 
     return anny.Anny().to(dtype)
@@ -190,7 +201,8 @@ class AnnyBody(BodyModel):
 
 
 def build_cache() -> float:
-    """Build (or load) anny's model cache in ANNY_CACHE_DIR; return the seconds it took."""
+    """Build (or load) anny's model cache in anny_cache_dir(); return the seconds it took."""
+    anny_cache_dir()
     from anny.paths import get_anny_cache_path
 
     cache = Path(get_anny_cache_path())
@@ -211,13 +223,11 @@ def build_cache() -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cha_core.body.anny_backend", description=__doc__.split("\n")[0])
     parser.add_argument("--build-cache", action="store_true",
-                        help="build anny's model cache in ANNY_CACHE_DIR (no-op when present)")
+                        help="build anny's model cache in ANNY_CACHE_DIR, default the repo's .cache/anny (no-op when present)")
     args = parser.parse_args(argv)
     if not args.build_cache:
         parser.print_help()
         return 2
-    if "ANNY_CACHE_DIR" not in os.environ:
-        print("ANNY_CACHE_DIR is not set: anny uses ~/.cache/anny", file=sys.stderr)
     build_cache()
     return 0
 

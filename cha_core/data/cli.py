@@ -12,7 +12,6 @@ otherwise it generates them in memory, and writes <out>/contact_sheet.png.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +82,6 @@ def preview_samples(data_dir: Path, subjects: int, seed: int, resolution: int) -
 
 def main(argv: list[str] | None = None) -> int:
     arguments = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     if arguments.command == "preview":
         samples, titles = preview_samples(arguments.data, arguments.subjects, arguments.seed, arguments.resolution)
         path = write_contact_sheet(arguments.out / "contact_sheet.png", samples, titles)

@@ -22,7 +22,6 @@ import abc
 import argparse
 import json
 import math
-import os
 import shlex
 import sys
 import time
@@ -341,7 +340,6 @@ def _stage(trainer: _StageTrainer, checkpoint: Path, resume: bool, steps: int, m
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
     progress = not args.no_progress
