@@ -4,6 +4,14 @@ Messages are published as the recorded CDR bytes (nothing is deserialized). Topi
 as latched are published reliable + transient_local, the others reliable with a queue of 100.
 With publish_clock the bag time goes out on /clock, so nodes with use_sim_time follow the bag.
 
+Paced playback (pace_after + pace_topic): before each message on pace_after (and at the end of
+a pass) the player waits, at most pace_timeout_s, for the graph's output on pace_topic with the
+header stamp of the previous pace_after message (e.g. the /avatar_frame of the previous camera
+image: that frame's other messages, in any order, are out by then), and goes on with the bag's
+timing from there. Every input is then processed on any machine, however loaded: what tests and
+deterministic replays need (a live graph on newest-only streams drops the frames it cannot keep
+up with instead).
+
     python -m cha_ros.bag_player --ros-args -p bag:=bags/run1 -p rate:=2.0
 """
 from __future__ import annotations
@@ -25,6 +33,7 @@ from rosgraph_msgs.msg import Clock
 
 from cha_ros.bag import BagReader
 from cha_ros.conversions import get_message, ns_to_stamp
+from cha_ros.latency import header_stamp_ns
 from cha_ros.node_tools import LATCHED, RELIABLE_QUEUE, declare
 
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -105,6 +114,16 @@ class BagPlayer(Node):
                                "use with publish_clock false")
         self.wait_timeout_s = float(declare(self, "wait_timeout_s", 10.0,
                                             "longest wait for the wait_for_subscribers topics, s"))
+        self.pace_after = declare(self, "pace_after", "",
+                                  "paced playback: before each message on this played topic, wait for pace_topic's "
+                                  "output for the previous one")
+        self.pace_topic = declare(self, "pace_topic", "",
+                                  "paced playback: the output topic (leading std_msgs/Header) whose message with "
+                                  "the stamp of a pace_after message is waited for")
+        self.pace_timeout_s = float(declare(self, "pace_timeout_s", 30.0,
+                                            "longest wait for one paced output, s (then play on)"))
+        self.pace_from_pass = declare(self, "pace_from_pass", 1,
+                                      "first pass that is paced (2: pass 1 builds the avatar, pass 2 animates it)")
         selected = declare_string_list(self, "topics", "topics to replay (empty = all)")
         self.wait_for = declare_string_list(self, "wait_for_subscribers",
                                             "topics (`topic` or `topic:count`) that need subscribers before playback starts")
@@ -114,7 +133,11 @@ class BagPlayer(Node):
             raise ValueError(f"rate must be > 0, got {self.rate}")
         if self.passes < 1 or self.replay_delay_s < 0:
             raise ValueError(f"need passes >= 1 and replay_delay_s >= 0, got {self.passes}, {self.replay_delay_s}")
+        if bool(self.pace_after) != bool(self.pace_topic) or not self.pace_timeout_s > 0:
+            raise ValueError("paced playback needs both pace_after and pace_topic, and pace_timeout_s > 0")
         self.replay_signal_received = False
+        self.paced_stamps: set[int] = set()
+        self.pace_subscription = None
         self.reader = BagReader(self.bag_path)
         bag_topics = self.reader.topics()
         missing = [topic for topic in selected if topic not in bag_topics]
@@ -175,10 +198,7 @@ class BagPlayer(Node):
         topic = self.resolve_topic_name(self.replay_after_topic)
         self.get_logger().info(f"waiting up to {self.replay_wait_timeout_s:.0f} s for a message on {topic} "
                                "before the next pass")
-        type_name = None
-        while type_name is None and time.monotonic() < deadline:
-            type_name = next((types[0] for name, types in self.get_topic_names_and_types() if name == topic), None)
-            rclpy.spin_once(self, timeout_sec=0.1)
+        type_name = self._topic_type(topic, deadline)
         if type_name is not None:
             subscription = self.create_subscription(get_message(type_name), topic, self._on_replay_signal,
                                                     LATCHED, raw=True)
@@ -195,11 +215,46 @@ class BagPlayer(Node):
     def _on_replay_signal(self, _) -> None:
         self.replay_signal_received = True
 
-    def play_once(self, deadline_s: float) -> int:
-        """Publish the bag once (until the monotonic deadline); returns the number of messages published."""
+    def _topic_type(self, topic: str, deadline_s: float) -> str | None:
+        """The type name of a graph topic, once discovered (spinning until the monotonic deadline)."""
+        while True:
+            type_name = next((types[0] for name, types in self.get_topic_names_and_types() if name == topic), None)
+            if type_name is not None or time.monotonic() >= deadline_s:
+                return type_name
+            rclpy.spin_once(self, timeout_sec=0.1)
+
+    def subscribe_pace_topic(self) -> None:
+        """Subscribe to pace_topic once it has a publisher (at most pace_timeout_s)."""
+        topic = self.resolve_topic_name(self.pace_topic)
+        type_name = self._topic_type(topic, time.monotonic() + self.pace_timeout_s)
+        if type_name is None:
+            self.get_logger().warning(f"pace_topic {topic} has no publisher after {self.pace_timeout_s:.0f} s: "
+                                      "playing unpaced")
+            return
+        self.pace_subscription = self.create_subscription(
+            get_message(type_name), topic, lambda data: self.paced_stamps.add(header_stamp_ns(data)),
+            RELIABLE_QUEUE, raw=True)
+
+    def wait_for_paced_output(self, stamp_ns: int) -> float:
+        """Spin until pace_topic carries a message stamped stamp_ns (at most pace_timeout_s);
+        returns the seconds waited. The clock stands still meanwhile."""
+        started = time.monotonic()
+        while stamp_ns not in self.paced_stamps and time.monotonic() < started + self.pace_timeout_s:
+            rclpy.spin_once(self, timeout_sec=0.01)
+        if stamp_ns not in self.paced_stamps:
+            self.get_logger().warning(f"no {self.pace_topic} stamped {stamp_ns} after {self.pace_timeout_s:.0f} s; "
+                                      "playing on")
+        self.paced_stamps.discard(stamp_ns)
+        return time.monotonic() - started
+
+    def play_once(self, deadline_s: float, paced: bool = False) -> int:
+        """Publish the bag once (until the monotonic deadline); returns the number of messages published.
+        paced: wait for pace_topic's output for each pace_after message (see the module docstring)."""
         schedule = None
         published = 0
+        paced_stamp = None
         last_report = time.monotonic()
+        paced = paced and self.pace_subscription is not None
         for topic, _, log_time_ns, data in self.reader.messages(list(self.topics)):
             if time.monotonic() >= deadline_s:
                 break
@@ -207,28 +262,35 @@ class BagPlayer(Node):
                 schedule = PlaybackSchedule(self.rate, log_time_ns, time.monotonic())
                 wall_offset_ns = time.time_ns() - int(schedule.wall_start_s * 1e9)
             self._wait(schedule.due_s(log_time_ns), schedule)
+            if paced and topic == self.pace_after and paced_stamp is not None:
+                schedule.wall_start_s += self.wait_for_paced_output(paced_stamp)
             if self.clock_publisher is not None:
                 self._publish_clock(log_time_ns)
             if topic in self.restamped_topics:
-                original_ns = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
-                due_s = schedule.due_s(original_ns[0] * 1_000_000_000 + original_ns[1])
+                due_s = schedule.due_s(header_stamp_ns(data))
                 data = restamp_cdr(data, int(due_s * 1e9) + wall_offset_ns)
             self.publishers_by_topic[topic].publish(bytes(data))
             published += 1
+            if paced and topic == self.pace_after:
+                paced_stamp = header_stamp_ns(data)
             if time.monotonic() - last_report >= 2.0:
                 last_report = time.monotonic()
                 share = f" ({100.0 * published / self.total:.0f}%)" if self.total else ""
                 self.get_logger().info(f"played {published} messages{share}, "
                                        f"bag time {(log_time_ns - schedule.first_log_time_ns) * 1e-9:.1f} s")
+        if paced_stamp is not None:
+            self.wait_for_paced_output(paced_stamp)
         return published
 
     def run(self) -> int:
         self.wait_for_subscribers()
+        if self.pace_topic:
+            self.subscribe_pace_topic()
         self._wait(time.monotonic() + self.start_delay_s)
         deadline_s = time.monotonic() + self.duration_s if self.duration_s > 0 else float("inf")
         played = 0
         while True:
-            published = self.play_once(deadline_s)
+            published = self.play_once(deadline_s, paced=bool(self.pace_topic) and played + 1 >= self.pace_from_pass)
             played += 1
             self.get_logger().info(f"end of bag (pass {played}): {published} messages published")
             if (not self.loop and played >= self.passes) or time.monotonic() >= deadline_s:
