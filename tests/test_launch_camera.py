@@ -18,42 +18,52 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 @pytest.mark.skipif(not PHOTO.exists(), reason="Debian opencv-doc (messi5.jpg) is installed by scripts/install_mediapipe.sh")
 def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, tmp_path):
     import cv2
+    import rclpy
+    from cha_msgs.msg import AvatarFrame
     from rclpy.node import Node
     from sensor_msgs.msg import Image
 
     from cha_ros.bag import BagReader
-    from cha_ros.conversions import array_to_image, avatar_frame_vertices
+    from cha_ros.conversions import array_to_image, avatar_frame_vertices, stamp_to_ns
     from cha_ros.node_tools import NEWEST_ONLY
 
     command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_saved_avatar.yaml"),
-               "--camera-topic", "/test_camera/image", "--timeout", "60",
+               "--camera-topic", "/test_camera/image", "--timeout", "300",
                "--set", f"recorder.output={tmp_path / 'session'}",
                "--set", f"rerun_bridge.output={tmp_path / 'live.rrd'}"]
     graph = subprocess.Popen(command, cwd=REPO, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True, start_new_session=True)
     node = Node("test_camera", context=rclpy_context)
     publisher = node.create_publisher(Image, "/test_camera/image", NEWEST_ONLY)
+    received = []
+    node.create_subscription(AvatarFrame, "/avatar_frame", received.append, NEWEST_ONLY)
     photo = np.ascontiguousarray(cv2.imread(str(PHOTO))[..., ::-1])
     try:
-        deadline = time.monotonic() + 40
+        deadline = time.monotonic() + 60
         while node.count_subscribers("/test_camera/image") < 3 and time.monotonic() < deadline:
             time.sleep(0.1)
         assert node.count_subscribers("/test_camera/image") >= 3, "hps, frame_selector and recorder subscribe"
-        while node.count_subscribers("/avatar_frame") < 2 and time.monotonic() < deadline:
+        while node.count_subscribers("/avatar_frame") < 3 and time.monotonic() < deadline:
             time.sleep(0.1)
-        time.sleep(2.0)  # the hps node loads MediaPipe's model after subscribing
-        for index in range(40):
-            stamp = node.get_clock().now().to_msg()
-            publisher.publish(array_to_image(photo, stamp, "camera"))
-            time.sleep(0.2)
+        # The photo at 5 Hz until two avatar frames came back (the second one tracked from the
+        # first), however long MediaPipe takes to load and run here, within a generous bound.
+        deadline = time.monotonic() + 120
+        while len(received) < 2 and time.monotonic() < deadline:
+            publisher.publish(array_to_image(photo, node.get_clock().now().to_msg(), "camera"))
+            end = time.monotonic() + 0.2
+            while time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
     finally:
         node.destroy_node()
         os.killpg(graph.pid, 2)
         output, _ = graph.communicate(timeout=30)
     assert graph.returncode == 0, output[-3000:]
-    frames = [BagReader.deserialize(t, raw) for _, t, _, raw in BagReader(tmp_path / "session").messages(["/avatar_frame"])]
-    assert len(frames) >= 10, f"{len(frames)} avatar frames from 40 photos\n{output[-3000:]}"
-    body, garments = avatar_frame_vertices(frames[-1])
-    assert np.all(np.isfinite(body)) and len(garments) == 2
-    # MediaPipe places the person in front of the camera (optical frame: z forward).
-    assert 0.5 < body[:, 2].mean() < 20.0
+    assert len(received) >= 2, f"no avatar frames from the photo within 120 s\n{output[-3000:]}"
+    recorded = {stamp_to_ns(BagReader.deserialize(t, raw).header.stamp)
+                for _, t, _, raw in BagReader(tmp_path / "session").messages(["/avatar_frame"])}
+    assert {stamp_to_ns(frame.header.stamp) for frame in received} <= recorded
+    for frame in received:
+        body, garments = avatar_frame_vertices(frame)
+        assert np.all(np.isfinite(body)) and len(garments) == 2
+        # MediaPipe places the person in front of the camera (optical frame: z forward).
+        assert 0.5 < body[:, 2].mean() < 20.0

@@ -215,3 +215,53 @@ def test_graph_paths_resolve_against_the_repo_from_any_directory(tmp_path, ros_e
                            cwd=tmp_path, env=dict(env, PYTHONPATH=str(REPO)), capture_output=True, text=True, timeout=60)
     assert cache.returncode == 0, cache.stderr
     assert Path(cache.stdout.strip()).resolve() == (REPO / ".cache" / "anny").resolve()
+
+
+def test_paced_playback_waits_for_each_output_of_the_graph(tmp_path, ros_env, rclpy_context, executor):
+    """A bag of 10 images 10 ms apart, paced on a slow echo (0.3 s per image): each image goes out
+    only after the echo of the one before, whatever the bag's timing."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+
+    from cha_ros.conversions import array_to_image, stamp_to_ns
+    from cha_ros.node_tools import RELIABLE_QUEUE
+
+    source = tmp_path / "source"
+    writer = BagWriter(source, {"/camera/image": ("sensor_msgs/msg/Image", "default")})
+    for index in range(10):
+        stamp = 1_000_000_000 + index * 10_000_000
+        image = array_to_image(np.full((8, 8, 3), index, np.uint8))
+        image.header.stamp.sec, image.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+        writer.write_message("/camera/image", image, stamp)
+    writer.close()
+    node = Node("slow_echo", context=rclpy_context)
+    echo = node.create_publisher(Image, "/slow_echo", RELIABLE_QUEUE)
+    events, waiting = [], []
+
+    def on_image(msg):
+        events.append(("image", stamp_to_ns(msg.header.stamp)))
+        waiting.append((time.monotonic() + 0.3, msg))
+
+    def echo_due():
+        while waiting and waiting[0][0] <= time.monotonic():
+            msg = waiting.pop(0)[1]
+            events.append(("echo", stamp_to_ns(msg.header.stamp)))
+            echo.publish(msg)
+
+    node.create_subscription(Image, "/camera/image", on_image, RELIABLE_QUEUE)
+    node.create_timer(0.02, echo_due)
+    executor.add_node(node)
+    graph = subprocess.Popen([PY, "-m", "cha_ros.cli", "launch", "graph_test_echo.yaml", "--bag", str(source),
+                              "--set", f"recorder.output={tmp_path / 'recorded'}", "--timeout", "60",
+                              "--set", "bag_player.pace_after=/camera/image", "--set", "bag_player.pace_topic=/slow_echo",
+                              "--set", "bag_player.wait_for_subscribers=['/camera/image:2']"],
+                             cwd=REPO, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        while graph.poll() is None:
+            executor.spin_once(timeout_sec=0.02)
+    finally:
+        output = graph.communicate(timeout=30)[0]
+    assert graph.returncode == 0, output[-3000:]
+    stamps = [1_000_000_000 + index * 10_000_000 for index in range(10)]
+    assert events == [(kind, stamp) for stamp in stamps for kind in ("image", "echo")], output[-3000:]
+
