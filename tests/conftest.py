@@ -1,14 +1,13 @@
 """Shared fixtures: an isolated ROS 2 environment per test process and an rclpy context."""
 from __future__ import annotations
 
+import contextlib
 import os
-import time
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-PYTHON = str(REPO / ".venv" / "bin" / "python")
+from helpers import REPO
+
 
 
 @pytest.fixture
@@ -34,16 +33,6 @@ def rclpy_context(ros_env):
     rclpy.try_shutdown(context=context)
 
 
-def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
-    """Spin the executor until predicate() holds or the timeout passes; returns predicate()."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.02)
-    return predicate()
-
-
 @pytest.fixture
 def executor(rclpy_context):
     """A single-threaded executor on the test's context; its nodes are destroyed afterwards."""
@@ -57,12 +46,29 @@ def executor(rclpy_context):
     executor.shutdown()
 
 
-@pytest.fixture
-def one_torch_thread():
-    """Run a test with one torch thread (small tensors: threads only add overhead and noise)."""
+@contextlib.contextmanager
+def _torch_threads(count: int):
     import torch
 
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Run a test with one torch thread (small tensors: threads only add overhead and noise; and
+    float sums then round the same way on every machine). A whole module: pytestmark =
+    pytest.mark.usefixtures("one_torch_thread")."""
+    with _torch_threads(1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread_for_the_module():
+    """one_torch_thread for module-scoped fixtures (e.g. a checkpoint trained once per module)."""
+    with _torch_threads(1):
+        yield

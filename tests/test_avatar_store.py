@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import spin_until
+from helpers import make_arm_avatar, spin_until
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -13,7 +13,6 @@ from cha_core.avatar import load_avatar, save_avatar
 from cha_ros.avatar_store import AvatarStore, avatar_file_name
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message
 from cha_ros.node_tools import LATCHED
-from test_drive import make_arm_avatar
 
 AvatarModel = get_message("cha_msgs/AvatarModel")
 
@@ -166,7 +165,7 @@ def test_an_edit_before_any_avatar_is_dropped(rclpy_context, executor):
 
 def test_the_dynamics_node_switches_to_the_edited_avatar(rclpy_context, executor, tmp_path):
     from cha_ros.dynamics_node import DynamicsNode
-    from conftest import REPO
+    from helpers import REPO
 
     store = _store(rclpy_context, executor, load=str(REPO / "bags" / "demo_avatar.npz"))
     dynamics = DynamicsNode(context=rclpy_context, parameter_overrides=[

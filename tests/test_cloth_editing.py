@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from cha_core.avatar import load_avatar, save_avatar
 from cha_core.body.anny_backend import AnnyBody
@@ -15,7 +14,7 @@ from cha_core.garments import GarmentBody, GarmentSize, make_garment
 from cha_core.garments.geometry import SurfaceQuery, boundary_loops, corner_angles, edges_with_counts
 from cha_core.garments.templates import MIN_CLEARANCE_M
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -188,21 +187,14 @@ def test_try_on_needs_one_body_topology(bodies, dressed_large):
 
 
 @pytest.mark.slow
-def test_the_dynamics_network_animates_a_swapped_garment(bodies, tmp_path):
+def test_the_dynamics_network_animates_a_swapped_garment(bodies):
     from cha_core.body.smplx_layout import SmplxParams
     from cha_core.dynamics.inference import DEFAULT_CHECKPOINT
     from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator
 
-    checkpoint = DEFAULT_CHECKPOINT
-    if not checkpoint.is_file():  # before the shipped weights exist: a few training steps
-        from test_dynamics_training import make_trainer
-
-        trainer = make_trainer(steps=10)
-        trainer.run(progress=False)
-        checkpoint = trainer.save(tmp_path / "dynamics.pt")
     small, large = bodies
     avatar = swap_garment(small, "tshirt", large)
-    animator = GarmentAnimator(AnimatorConfig(solver="network", checkpoint=str(checkpoint)))
+    animator = GarmentAnimator(AnimatorConfig(solver="network", checkpoint=str(DEFAULT_CHECKPOINT)))
     assert animator.set_avatar(avatar)
     inside = []
     for index in range(30):
@@ -213,5 +205,4 @@ def test_the_dynamics_network_animates_a_swapped_garment(bodies, tmp_path):
         garment = frame.garments[0]
         assert np.all(np.isfinite(garment))
         inside.append(float((SurfaceQuery(frame.body, avatar.body.faces).signed_distance(garment) < 0).mean()))
-    print(f"\nswapped tshirt, 30 frames ({checkpoint.name}): at most {max(inside):.2%} of its vertices inside the body")
     assert max(inside) < 0.02, f"up to {max(inside):.1%} of the swapped tshirt inside the body"

@@ -108,9 +108,8 @@ def test_seg_set_loads_with_every_class_of_the_data_engine(seg_set):
     assert set(train.subject) == {0} and set(validation.subject) == {1}
 
 
-def test_a_few_training_steps_lower_the_loss(seg_set):
+def test_a_few_training_steps_lower_the_loss(seg_set, one_torch_thread):
     images = load_seg_images(seg_set)
-    torch.set_num_threads(1)
     trainer = SegTrainer(images, model_config=SegmentationNetConfig(input_size=48, base_channels=8, levels=3),
                          train_config=SegTrainConfig(steps=40, batch=6, learning_rate=5e-3, seed=1),
                          augment_config=AugmentConfig(zoom=(0.9, 1.1), rotation_deg=3.0, background_probability=0.5))

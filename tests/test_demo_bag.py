@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from tests.conftest import REPO
+from helpers import REPO
 
 MOVED_BY_REMESHING_M = 1e-5
 """A garment vertex farther than this from every shipped vertex was placed by a different remeshing decision."""

@@ -7,62 +7,16 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from cha_core.avatar import Avatar, GarmentData, MeshData
+from cha_core.avatar import MeshData
 from cha_core.body.kinematics import Skeleton, axis_angle_to_matrix, linear_blend_skinning
 from cha_core.body.smplx_layout import SMPLX_BODY_JOINTS, SmplxParams
 from cha_core.drive.mesh_ops import VertexNormals, face_subset, triangle_soup
 from cha_core.drive.poser import AvatarPoser, AvatarSkinner
-
-SHOULDER, ELBOW, WRIST = 0.0, 0.30, 0.55
-ARM_END = 0.70
-
+from helpers import ELBOW, cylinder, make_arm_avatar, tight_top
 
 def _rotation_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _cylinder(x_start: float, x_end: float, radius: float, rings: int = 15, segments: int = 12):
-    """Open tube along +x: (rings*segments, 3) vertices and its (M, 3) faces, outward normals."""
-    x = np.linspace(x_start, x_end, rings)
-    angle = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
-    vertices = np.stack([np.repeat(x, segments), radius * np.tile(np.cos(angle), rings),
-                         radius * np.tile(np.sin(angle), rings)], axis=1).astype(np.float32)
-    faces = []
-    for ring in range(rings - 1):
-        for seg in range(segments):
-            a, b = ring * segments + seg, ring * segments + (seg + 1) % segments
-            c, d = a + segments, b + segments
-            faces += [[a, b, d], [a, d, c]]
-    return vertices, np.asarray(faces, np.int64)
-
-
-def _arm_weights(x: np.ndarray, blend: float = 0.03):
-    """Two influences per vertex: hard upper arm / forearm / hand with linear blends at the joints."""
-    bones = np.zeros((len(x), 2), np.int64)
-    weights = np.zeros((len(x), 2), np.float32)
-    for joint, (parent, child) in ((ELBOW, (0, 1)), (WRIST, (1, 2))):
-        t = np.clip((x - joint + blend) / (2 * blend), 0.0, 1.0)
-        region = (x > (ELBOW + WRIST) / 2) if joint == WRIST else (x <= (ELBOW + WRIST) / 2)
-        bones[region] = (parent, child)
-        weights[region, 0] = 1.0 - t[region]
-        weights[region, 1] = t[region]
-    return bones, weights
-
-
-def make_arm_avatar() -> Avatar:
-    """A 3-bone arm (upper arm, forearm, hand along +x) with a skin tube and a sleeve garment."""
-    rest = np.tile(np.eye(4), (3, 1, 1))
-    rest[:, 0, 3] = (SHOULDER, ELBOW, WRIST)
-    skeleton = Skeleton(["upperarm", "forearm", "hand"], np.array([-1, 0, 1]), rest)
-    vertices, faces = _cylinder(SHOULDER, ARM_END, 0.04)
-    bones, weights = _arm_weights(vertices[:, 0])
-    sleeve_vertices, sleeve_faces = _cylinder(0.05, 0.45, 0.05, rings=9)
-    sleeve_bones, sleeve_weights = _arm_weights(sleeve_vertices[:, 0])
-    sleeve = GarmentData("sleeve", "longsleeve", MeshData(sleeve_vertices, sleeve_faces, skin_bones=sleeve_bones,
-                                                          skin_weights=sleeve_weights))
-    return Avatar("arm", skeleton, MeshData(vertices, faces, skin_bones=bones, skin_weights=weights),
-                  garments=[sleeve])
 
 
 @pytest.fixture
@@ -129,7 +83,7 @@ def test_poser_rejects_unskinned_garments_and_batches(arm):
 
 
 def test_vertex_normals_of_a_tube_point_outwards():
-    vertices, faces = _cylinder(0.0, 1.0, 0.5, rings=6, segments=16)
+    vertices, faces = cylinder(0.0, 1.0, 0.5, rings=6, segments=16)
     normals = VertexNormals(faces, len(vertices))(vertices)
     radial = vertices[:, 1:] / np.linalg.norm(vertices[:, 1:], axis=1, keepdims=True)
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
@@ -168,21 +122,6 @@ def body_avatar():
     avatar = make_body_avatar(None, "test-body")
     avatar.garments.append(tight_top(avatar))
     return avatar
-
-
-def tight_top(avatar: Avatar) -> GarmentData:
-    """A garment made of the body's torso faces pushed 1 cm out along the normals, same skin weights."""
-    body = avatar.body
-    y = body.vertices[:, 1]
-    torso = (y > 0.0) & (y < 0.45) & (np.abs(body.vertices[:, 0]) < 0.2)
-    faces = body.faces[torso[body.faces].all(axis=1)]
-    used = np.unique(faces)
-    remap = np.full(len(body.vertices), -1)
-    remap[used] = np.arange(len(used))
-    normals = VertexNormals(body.faces, len(body.vertices))(body.vertices)
-    mesh = MeshData((body.vertices[used] + 0.01 * normals[used]).astype(np.float32), remap[faces],
-                    skin_bones=body.skin_bones[used], skin_weights=body.skin_weights[used])
-    return GarmentData("top", "tshirt", mesh)
 
 
 def _descendants(skeleton: Skeleton, name: str) -> np.ndarray:

@@ -8,7 +8,6 @@ from dataclasses import asdict
 
 import numpy as np
 import pytest
-import torch
 
 from cha_core.dynamics import LevelConfig, ModelConfig
 from cha_bench.dynamics.baselines import (NEVER_REBUILD, POSE_FEATURES, PoseMLPBaseline, PoseMLPConfig, SkinnedMotion,
@@ -22,7 +21,7 @@ from cha_core.garments import MATERIAL_PRESETS, GarmentSize
 from cha_core.physics import ClothTopology
 from cha_core.physics.scenes import grid_cloth, sphere_body
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def falling_grid(frames: int = 10) -> TrainingSequence:

@@ -15,7 +15,7 @@ from cha_core.dynamics.model import GraphLevel
 from cha_core.garments import MATERIAL_PRESETS
 from cha_core.physics.scenes import grid_cloth, sphere_body
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 DT = 1.0 / 30.0
 
 

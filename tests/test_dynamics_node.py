@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import PYTHON, REPO, spin_until
+from helpers import PYTHON, REPO, spin_until, tight_top
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -26,7 +26,6 @@ from cha_ros.conversions import avatar_frame_vertices, avatar_to_msg, body_param
 from cha_ros.dynamics_node import READY_MESSAGE, DynamicsNode
 from cha_ros.marker import AvatarMarkerBuilder
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY
-from test_drive import tight_top
 
 AvatarModel = get_message("cha_msgs/AvatarModel")
 AvatarFrame = get_message("cha_msgs/AvatarFrame")
@@ -45,9 +44,8 @@ def clothed_avatar():
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def checkpoint(tmp_path_factory, one_torch_thread_for_the_module):
     """A checkpoint of a small network trained for two steps on a falling grid (cha train dynamics' format)."""
-    import torch
 
     from cha_core.dynamics import LevelConfig, ModelConfig
     from cha_core.dynamics.sequences import TrainingSequence
@@ -55,8 +53,6 @@ def checkpoint(tmp_path_factory):
     from cha_core.physics import ClothTopology
     from cha_core.physics.scenes import grid_cloth, sphere_body
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     vertices, faces = grid_cloth(6, 0.3, 0.5)
     sphere, sphere_faces = sphere_body(0.15, subdivisions=1)
     body = np.stack([sphere + [0.0, 0.002 * frame, 0.0] for frame in range(4)])
@@ -65,9 +61,7 @@ def checkpoint(tmp_path_factory):
     trainer = Trainer([sequence], ModelConfig(LevelConfig(16, 1), LevelConfig(8, 1)),
                       train_config=TrainConfig(steps=2, coarse_fraction=0.5, rollout_frames=2))
     trainer.run(steps=2, progress=False)
-    path = trainer.save(tmp_path_factory.mktemp("checkpoint") / "dynamics.pt")
-    torch.set_num_threads(threads)
-    return path
+    return trainer.save(tmp_path_factory.mktemp("checkpoint") / "dynamics.pt")
 
 
 class Probe:

@@ -15,7 +15,7 @@ from cha_core.dynamics.runtime import (AnimatorConfig, GarmentAnimator, animator
 from cha_core.effects import EffectsConfig
 from cha_core.garments.geometry import SurfaceQuery
 from cha_core.physics.collision import DEFAULT_COLLISION_MARGIN_M
-from tests.conftest import REPO
+from helpers import REPO
 
 FRAME = 1.0 / 30.0
 

@@ -3,6 +3,7 @@ checkpoint saves, resumes, stays small and loads into the inference API; the los
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from cha_core.dynamics import ClothDynamics, LevelConfig, ModelConfig
@@ -12,7 +13,7 @@ from cha_core.garments import MATERIAL_PRESETS
 from cha_core.physics import ClothTopology
 from cha_core.physics.scenes import grid_cloth, sphere_body
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def falling_cloth_sequence(frames: int = 12) -> TrainingSequence:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import REPO
+from helpers import REPO
 from cha_core.avatar import load_avatar
 from cha_ros.cli import main as cha
 

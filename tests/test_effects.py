@@ -4,7 +4,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from cha_core.avatar.model import GarmentData, MeshData
@@ -21,12 +20,7 @@ BODY = sphere_body(RADIUS, subdivisions=3)
 CONFIG_FILE = Path(__file__).resolve().parents[1] / "config" / "effects.yaml"
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def shell(name, offset, y_range=(-1.0, 1.0), layer=0, subdivisions=3):

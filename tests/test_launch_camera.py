@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import REPO
+from helpers import REPO
 
 PHOTO = Path("/usr/share/doc/opencv-doc/examples/data/messi5.jpg")
 pytestmark = [pytest.mark.ros, pytest.mark.slow]

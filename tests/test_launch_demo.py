@@ -1,7 +1,12 @@
 """The saved-avatar graph (config/graph_saved_avatar.yaml) on the demo bag, each node in its own process, then a replay of the
-recorded session through the same graph with the skinning solver: frames arrive complete, the
-simulated garments are finite, stay out of the body and move differently from skinning, and
-replay is deterministic."""
+recorded session through the same graph and the same network solver: every image gives a complete
+frame, the simulated garments are finite, stay out of the body and move differently from skinning,
+and the replay gives the same body and garments.
+
+Both runs play paced (bag_player pace_after/pace_topic): each camera image waits, at most
+PACE_TIMEOUT_S, for the avatar frame of the one before, so every frame is processed however slow
+or loaded the machine is (a live graph drops the frames it cannot keep up with instead; how many
+it keeps is `cha demo`'s latency table, not a test)."""
 from __future__ import annotations
 
 import subprocess
@@ -10,21 +15,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import REPO
+from helpers import REPO
 
 DEMO_BAG = REPO / "bags" / "demo"
 INPUT_TOPICS = "[/camera/image_raw,/camera/camera_info,/recorded/body_params]"
-# Half speed: on 2 shared cores newest-frame-only streams drop frames when a stage falls behind,
-# which is right for a live graph but would make the frame counts below depend on machine load.
-RATE = 0.5
+PACE_TIMEOUT_S = 60.0
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
 def launch(bag: Path, out: Path, env: dict[str, str], extra: list[str] = ()) -> subprocess.CompletedProcess:
     command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_saved_avatar.yaml"), "--bag", str(bag),
-               "--timeout", "150", "--set", f"recorder.output={out / 'session'}",
-               "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", f"bag_player.rate={RATE}", *extra]
-    return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=200)
+               "--timeout", "900", "--set", f"recorder.output={out / 'session'}",
+               "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", "bag_player.pace_after=/camera/image_raw",
+               "--set", "bag_player.pace_topic=/avatar_frame", "--set", f"bag_player.pace_timeout_s={PACE_TIMEOUT_S}",
+               *extra]
+    return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=1000)
 
 
 def read_frames(session: Path, with_effects: bool = False) -> dict:
@@ -38,16 +43,6 @@ def read_frames(session: Path, with_effects: bool = False) -> dict:
         vertices = avatar_frame_vertices(msg)
         frames[stamp_to_ns(msg.header.stamp)] = (*vertices, list(msg.effects)) if with_effects else vertices
     return frames
-
-
-def dynamics_statuses(session: Path) -> list[tuple[int, str]]:
-    from cha_ros.bag import BagReader
-
-    statuses = []
-    for _, type_name, _, raw in BagReader(session).messages(["/diagnostics"]):
-        statuses += [(s.level, s.message) for s in BagReader.deserialize(type_name, raw).status
-                     if s.name.endswith("/dynamics")]
-    return statuses
 
 
 def input_stamps(bag: Path, topic: str) -> list[int]:
@@ -66,10 +61,23 @@ def demo_run(tmp_path_factory):
     first, second = tmp_path_factory.mktemp("first"), tmp_path_factory.mktemp("replay")
     result = launch(DEMO_BAG, first, env)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    replay = launch(first / "session", second, env, ["--set", f"bag_player.topics={INPUT_TOPICS}",
-                                                     "--set", "dynamics.solver=skinning"])
+    replay = launch(first / "session", second, env, ["--set", f"bag_player.topics={INPUT_TOPICS}"])
     assert replay.returncode == 0, replay.stdout[-3000:] + replay.stderr[-3000:]
     return first, second, result.stdout
+
+
+def skinned_frames(avatar) -> dict:
+    """{stamp: (body, garments)} of the avatar skinned to the bag's recorded body parameters."""
+    from cha_core.drive.poser import AvatarPoser
+    from cha_ros.bag import BagReader
+    from cha_ros.conversions import body_params_from_msg, stamp_to_ns
+
+    poser = AvatarPoser(avatar)
+    frames = {}
+    for _, type_name, _, raw in BagReader(DEMO_BAG).messages(["/recorded/body_params"]):
+        msg = BagReader.deserialize(type_name, raw)
+        frames[stamp_to_ns(msg.header.stamp)] = poser.pose(body_params_from_msg(msg))
+    return frames
 
 
 def test_graph_streams_complete_finite_frames(demo_run):
@@ -78,23 +86,15 @@ def test_graph_streams_complete_finite_frames(demo_run):
     first, second, _ = demo_run
     images = input_stamps(DEMO_BAG, "/camera/image_raw")
     avatar = load_avatar(REPO / "bags" / "demo_avatar.npz")
-    simulated, skinned = read_frames(first / "session"), read_frames(second / "session")
-    # Skinning keeps up with the replay; the network drops frames (newest only) when it cannot, and says so.
-    assert len(skinned) >= 0.9 * len(images), f"{len(skinned)} of {len(images)} skinned frames arrived"
-    assert len(simulated) >= 15, f"only {len(simulated)} simulated frames"
-    if len(simulated) < 0.9 * len(images):
-        from diagnostic_msgs.msg import DiagnosticStatus
-
-        assert any(level == DiagnosticStatus.WARN and "falling behind" in message
-                   for level, message in dynamics_statuses(first / "session"))
-    for frames in (simulated, skinned):
-        assert set(frames) <= set(images), "every frame carries the stamp of a camera image"
+    for session in (first / "session", second / "session"):
+        frames = read_frames(session)
+        assert set(frames) == set(images), "paced: one frame per camera image, with its stamp"
         for body, garments in frames.values():
             assert body.shape == avatar.body.vertices.shape
             assert [g.shape for g in garments] == [g.mesh.vertices.shape for g in avatar.garments]
             assert np.all(np.isfinite(body)) and all(np.all(np.isfinite(g)) for g in garments)
     # The body stands in front of the camera (optical frame: z forward) at a plausible distance.
-    depths = np.array([body[:, 2].mean() for body, _ in simulated.values()])
+    depths = np.array([body[:, 2].mean() for body, _ in read_frames(first / "session").values()])
     assert np.all((depths > 2.0) & (depths < 7.0))
 
 
@@ -102,17 +102,17 @@ def test_simulated_garments_move_differently_from_skinning_and_stay_out_of_the_b
     from cha_core.avatar import load_avatar
     from cha_core.garments.geometry import SurfaceQuery
 
-    first, second, _ = demo_run
-    faces = load_avatar(REPO / "bags" / "demo_avatar.npz").body.faces
+    first, _, _ = demo_run
+    avatar = load_avatar(REPO / "bags" / "demo_avatar.npz")
     simulated = read_frames(first / "session", with_effects=True)
-    skinned = read_frames(second / "session")
-    common = sorted(set(simulated) & set(skinned))[1:]  # the first frame starts from the skinned pose
-    assert len(common) >= 10
+    skinned = skinned_frames(avatar)
+    stamps = sorted(simulated)[1::4]  # the first frame starts from the skinned pose
     offsets, inside, inside_skinned = [], [], []
-    for stamp in common[::2]:
+    for stamp in stamps:
         body, garments, effects = simulated[stamp]
         assert effects[0] == "solver: network+global"
-        surface = SurfaceQuery(body, faces)
+        np.testing.assert_allclose(body, skinned[stamp][0], atol=1e-4)  # the node poses the body as the poser does
+        surface = SurfaceQuery(body, avatar.body.faces)
         for garment, skin in zip(garments, skinned[stamp][1]):
             offsets.append(np.linalg.norm(garment - skin, axis=1).mean())
             inside.append((surface.signed_distance(garment) < 0).mean())
@@ -142,11 +142,14 @@ def test_rerun_recording_written(demo_run):
     assert recording.exists() and recording.stat().st_size > 1_000_000
 
 
-def test_replayed_session_gives_the_same_frames(demo_run):
+def test_replayed_session_gives_the_same_body_and_garments(demo_run):
+    """Replaying the recorded inputs through the network solver: the same frames in the same order
+    (paced), one torch thread in the dynamics node, so the same float operations: bit-identical."""
     first, second, _ = demo_run
     original, replayed = read_frames(first / "session"), read_frames(second / "session")
-    common = sorted(set(original) & set(replayed))
-    # The replay (skinning) keeps >= 90 % of the frames, the simulated run far fewer: most of those are in it.
-    assert len(common) >= 0.7 * len(original)
-    worst = max(float(np.abs(original[s][0] - replayed[s][0]).max()) for s in common)
-    assert worst < 1e-6, f"replayed body vertices differ by up to {worst} m"
+    assert sorted(original) == sorted(replayed)
+    for stamp in sorted(original):
+        (body, garments), (body_again, garments_again) = original[stamp], replayed[stamp]
+        np.testing.assert_array_equal(body, body_again)
+        for garment, garment_again in zip(garments, garments_again, strict=True):
+            np.testing.assert_array_equal(garment, garment_again)

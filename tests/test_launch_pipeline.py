@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tests.conftest import REPO
+from helpers import REPO
 
 DEMO_BAG = REPO / "bags" / "demo"
 DEMO_AVATAR = REPO / "bags" / "demo_avatar.npz"

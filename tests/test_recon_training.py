@@ -33,8 +33,7 @@ def data_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def cache(data_dir, anny):
-    torch.set_num_threads(1)
+def cache(data_dir, anny, one_torch_thread_for_the_module):
     generate_frame_set("recon", SET, data_dir, anny=anny, progress=False)
     directory = prepare_set(data_dir / "recon", PREPARE, progress=False, anny=anny)
     arrays = SubjectCache(directory).subjects[0]

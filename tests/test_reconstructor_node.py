@@ -11,14 +11,13 @@ import pytest
 import trimesh
 
 
-from conftest import REPO, spin_until  # noqa: E402
+from helpers import REPO, demo_keyframe_set, spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from cha_core.avatar import load_avatar  # noqa: E402
-from cha_ros.bag import BagReader  # noqa: E402
-from cha_ros.conversions import get_message, keyframe_inputs_from_msg, mesh_from_msg, stamp_to_ns  # noqa: E402
+from cha_ros.conversions import get_message, keyframe_inputs_from_msg, mesh_from_msg  # noqa: E402
 from cha_ros.node_tools import LATCHED  # noqa: E402
 from cha_ros.recon_node import ReconstructorNode, select_evenly, shipped_implicit_path  # noqa: E402
 
@@ -29,26 +28,6 @@ TriangleMesh = get_message("cha_msgs/TriangleMesh")
 DEMO_BAG = REPO / "bags" / "demo"
 DEMO_AVATAR = REPO / "bags" / "demo_avatar.npz"
 STEPS = ("keyframes", "normals", "image_features", "surface", "skinning")
-
-
-def demo_keyframe_set(count: int = 3):
-    """A KeyframeSet of `count` demo-bag frames (image, camera info and recorded body parameters paired by stamp)."""
-    by_topic: dict[str, dict[int, object]] = {}
-    for topic, type_name, _, raw in BagReader(DEMO_BAG).messages(
-            ["/camera/image_raw", "/camera/camera_info", "/recorded/body_params"]):
-        msg = BagReader.deserialize(type_name, raw)
-        by_topic.setdefault(topic, {})[stamp_to_ns(msg.header.stamp)] = msg
-    stamps = sorted(set.intersection(*(set(messages) for messages in by_topic.values())))
-    msg = KeyframeSet()
-    for index in select_evenly(len(stamps), count):
-        stamp = stamps[index]
-        msg.images.append(by_topic["/camera/image_raw"][stamp])
-        msg.camera_infos.append(by_topic["/camera/camera_info"][stamp])
-        msg.body_params.append(by_topic["/recorded/body_params"][stamp])
-        msg.source_indices.append(index)
-        msg.yaw.append(0.0)
-        msg.reasons.append("test")
-    return msg
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from conftest import spin_until
+from helpers import make_arm_avatar, spin_until
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
@@ -18,7 +18,6 @@ from cha_ros.conversions import array_to_image, avatar_frame_to_msg, avatar_to_m
     mesh_to_msg, ns_to_stamp
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY
 from cha_ros.rerun_bridge import RerunBridge, downscale
-from test_drive import make_arm_avatar
 
 AvatarModel = get_message("cha_msgs/AvatarModel")
 AvatarFrame = get_message("cha_msgs/AvatarFrame")

@@ -14,11 +14,10 @@ import trimesh
 import yaml
 
 
-from conftest import REPO, spin_until  # noqa: E402
+from helpers import REPO, demo_keyframe_set, spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from test_reconstructor_node import demo_keyframe_set  # noqa: E402
 
 from cha_core.avatar import MeshData, load_avatar  # noqa: E402
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message, mesh_from_msg, mesh_to_msg  # noqa: E402
