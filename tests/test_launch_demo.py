@@ -20,6 +20,7 @@ from helpers import REPO
 DEMO_BAG = REPO / "bags" / "demo"
 INPUT_TOPICS = "[/camera/image_raw,/camera/camera_info,/recorded/body_params]"
 PACE_TIMEOUT_S = 60.0
+RATE = 4.0  # paced: the graph sets the speed; the bag's (or the recorded session's) timing only spaces the frames
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
@@ -28,7 +29,7 @@ def launch(bag: Path, out: Path, env: dict[str, str], extra: list[str] = ()) -> 
                "--timeout", "900", "--set", f"recorder.output={out / 'session'}",
                "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", "bag_player.pace_after=/camera/image_raw",
                "--set", "bag_player.pace_topic=/avatar_frame", "--set", f"bag_player.pace_timeout_s={PACE_TIMEOUT_S}",
-               *extra]
+               "--set", f"bag_player.rate={RATE}", *extra]
     return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=1000)
 
 

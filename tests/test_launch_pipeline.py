@@ -15,8 +15,12 @@ from helpers import REPO
 
 DEMO_BAG = REPO / "bags" / "demo"
 DEMO_AVATAR = REPO / "bags" / "demo_avatar.npz"
-# Half speed, as in test_launch_demo: fewer frames dropped by the newest-only streams on 2 cores.
+# Pass 1 (keyframes, then the avatar is built) at half speed: the frame selector sees most frames
+# on 2 loaded cores. Pass 2 is paced (bag_player pace_after/pace_topic): each camera image waits,
+# at most PACE_TIMEOUT_S, for the avatar frame of the one before, so every frame is animated
+# however slow the machine (how many a live graph keeps is `cha demo`'s latency table).
 RATE = 0.5
+PACE_TIMEOUT_S = 60.0
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
@@ -30,7 +34,9 @@ def pipeline_run(tmp_path_factory):
     command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_demo.yaml"), "--bag", str(DEMO_BAG),
                "--timeout", "700", "--set", f"recorder.output={out / 'session'}",
                "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", f"avatar_store.save_dir={out / 'avatars'}",
-               "--set", f"bag_player.rate={RATE}"]
+               "--set", f"bag_player.rate={RATE}", "--set", "bag_player.pace_after=/camera/image_raw",
+               "--set", "bag_player.pace_topic=/avatar_frame", "--set", "bag_player.pace_from_pass=2",
+               "--set", f"bag_player.pace_timeout_s={PACE_TIMEOUT_S}"]
     result = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=800)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-3000:]
     messages: dict[str, list] = {}
@@ -100,24 +106,20 @@ def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(
 
 
 def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeline_run, accuracy):
-    from diagnostic_msgs.msg import DiagnosticStatus
-
+    from cha_ros.bag import BagReader
     from cha_ros.conversions import avatar_frame_vertices, avatar_from_msg, stamp_to_ns
+    from cha_ros.latency import header_stamp_ns
 
     _, messages, _ = pipeline_run
     avatar = avatar_from_msg(messages["/avatar"][-1])
     frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m) for m in messages["/avatar_frame"]}
-    images = len(messages["/camera/camera_info"]) // 2   # two passes
-    # newest-only: the network (~75 ms per frame for this outfit on 2 loaded cores) drops frames
-    # it cannot keep up with, and says so
-    assert len(frames) >= 15, f"only {len(frames)} animated frames of {images}"
-    if len(frames) < 0.9 * images:
-        assert any(status.level == DiagnosticStatus.WARN and "falling behind" in status.message
-                   for msg in messages["/diagnostics"] for status in msg.status if status.name.endswith("/dynamics"))
+    images = {header_stamp_ns(raw) for _, _, _, raw in BagReader(DEMO_BAG).messages(["/camera/image_raw"])}
+    assert set(frames) == images, "paced pass 2: one animated frame per camera image"
     for body, garments in frames.values():
         assert body.shape == avatar.body.vertices.shape and np.isfinite(body).all()
         assert all(np.isfinite(garment).all() for garment in garments)
+    truth = {header_stamp_ns(raw) for _, _, _, raw in BagReader(DEMO_BAG).messages(["/gt/avatar_frame"])}
+    assert [stamp for stamp, _ in accuracy.animated_mm] == sorted(truth)  # every ground-truth frame scored
     animated = [value for _, value in accuracy.animated_mm]
-    assert len(animated) >= 3   # ground truth is every 5th frame; newest-only drops frames under load
     # measured 9 mm on the first frame growing to 40-70 mm: the shipped network drifts (issue #5)
     assert np.median(animated) < 60.0, f"animated garments {np.median(animated):.1f} mm from the true ones"
