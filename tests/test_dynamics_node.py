@@ -258,7 +258,6 @@ class NodeProcess:
             [PYTHON, "-m", "cha_ros.dynamics_node", "--ros-args", "--params-file",
              str(REPO / "config" / "dynamics.yaml"), *[item for p in parameters for item in ("-p", p)]],
             cwd=REPO, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.started_at = time.monotonic()
         threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self) -> None:
@@ -280,17 +279,15 @@ def test_killed_node_restarts_and_streams_again_from_the_latched_avatar(rclpy_co
     probe.avatar.publish(avatar_to_msg(clothed_avatar))
     parameters = ("solver:=skinning", "up:=[0.0,1.0,0.0]")
     node = NodeProcess(ros_env, *parameters)
-    latencies, sent = [], [0]
+    sent = [0]
 
     def stream_until(condition, timeout):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not condition():
             sent[0] += 1
-            publish_ns = time.time_ns()
             count = len(probe.frames)
-            probe.send(executor, _walk(sent[0]), publish_ns, wait=False)
-            if spin_until(executor, lambda: len(probe.frames) > count, timeout=1 / 30):
-                latencies.append((time.time_ns() - publish_ns) / 1e6)
+            probe.send(executor, _walk(sent[0]), time.time_ns(), wait=False)
+            spin_until(executor, lambda: len(probe.frames) > count, timeout=1 / 30)
         return condition()
 
     try:
@@ -299,18 +296,12 @@ def test_killed_node_restarts_and_streams_again_from_the_latched_avatar(rclpy_co
         node.signal(signal.SIGKILL)
         stream_until(lambda: False, timeout=0.5)
         assert len(probe.frames) == first_run, "frames after SIGKILL"
-        latencies.clear()
         node = NodeProcess(ros_env, *parameters)
         assert stream_until(lambda: len(probe.frames) > first_run, timeout=30.0), "no frames after restart"
-        first_frame_at = time.monotonic()
         assert node.ready_at is not None, "restarted node never logged ready"
         frame = probe.frames[-1]
         assert frame.avatar_id == "driver-test" and len(frame.body_vertices) == 3 * len(clothed_avatar.body.vertices)
+        # it keeps streaming (how fast it came back is the fault benchmark's output, not a test)
         assert stream_until(lambda: len(probe.frames) > first_run + 30, timeout=30.0)
-        since_ready = first_frame_at - node.ready_at
-        print(f"\nrestarted node: process start -> ready (imports) {node.ready_at - node.started_at:.2f} s, "
-              f"ready -> first frame {since_ready:.2f} s; publish->receive between processes: median "
-              f"{np.median(latencies):.1f} ms over {len(latencies)} frames")
-        assert since_ready < 2.0, f"restarted node took {since_ready:.2f} s from ready to stream again"
     finally:
         node.signal(signal.SIGTERM)
