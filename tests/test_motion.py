@@ -236,3 +236,14 @@ def test_bvh_reads_a_compressed_file_as_its_text(cmu_source, tmp_path):
     assert source.joint_names == cmu_source.joint_names
     np.testing.assert_array_equal(source.root_positions, cmu_source.root_positions)
     np.testing.assert_array_equal(source.rotations, cmu_source.rotations)
+
+
+def test_every_clip_a_recipe_names_ships_with_the_repo():
+    """The dynamics recipe and its held-out clips, the image sets' pose pool and the demo bag's
+    walk all load from the repo (the CMU clips in cha_core/motion/data, the rest in pybullet)."""
+    from cha_core.data.demo_scene import DemoConfig
+    from cha_core.data.frames import UPRIGHT_CLIPS
+    from cha_core.dynamics.sequences import DEFAULT_CLIPS, HELD_OUT_CLIPS
+
+    named = set(DEFAULT_CLIPS) | set(HELD_OUT_CLIPS) | set(UPRIGHT_CLIPS) | {DemoConfig().walk_clip}
+    assert named <= set(library.list_clips())
