@@ -145,7 +145,6 @@ def test_train_command_resumes_and_ships(seg_set, tmp_path):
     assert Segmenter.load(tmp_path / "ship.pt").predict(np.zeros((40, 40, 3), np.uint8)).shape == (CLASS_COUNT, 40, 40)
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped segmentation checkpoint")
 def test_shipped_model_segments_unseen_subjects(seg_set):
     """The shipped network on the test set's subjects (seed 777, not in its training set)."""
     segmenter = Segmenter.load()
