@@ -133,8 +133,10 @@ class BagPlayer(Node):
             raise ValueError(f"rate must be > 0, got {self.rate}")
         if self.passes < 1 or self.replay_delay_s < 0:
             raise ValueError(f"need passes >= 1 and replay_delay_s >= 0, got {self.passes}, {self.replay_delay_s}")
-        if bool(self.pace_after) != bool(self.pace_topic) or not self.pace_timeout_s > 0:
-            raise ValueError("paced playback needs both pace_after and pace_topic, and pace_timeout_s > 0")
+        if bool(self.pace_after) != bool(self.pace_topic) or not self.pace_timeout_s > 0 or self.pace_from_pass < 1:
+            raise ValueError("paced playback needs both pace_after and pace_topic, pace_timeout_s > 0 and "
+                             f"pace_from_pass >= 1; got {self.pace_after!r}, {self.pace_topic!r}, "
+                             f"{self.pace_timeout_s}, {self.pace_from_pass}")
         self.replay_signal_received = False
         self.paced_stamps: set[int] = set()
         self.pace_subscription = None
