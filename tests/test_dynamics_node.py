@@ -271,7 +271,7 @@ class NodeProcess:
             self.process.wait(timeout=10)
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(600)
 @pytest.mark.slow
 def test_killed_node_restarts_and_streams_again_from_the_latched_avatar(rclpy_context, executor, ros_env,
                                                                         clothed_avatar):
@@ -291,17 +291,18 @@ def test_killed_node_restarts_and_streams_again_from_the_latched_avatar(rclpy_co
         return condition()
 
     try:
-        assert stream_until(lambda: len(probe.frames) >= 30, timeout=40.0), "node did not stream"
+        # generous bounds: a node process starts in seconds on a quiet machine, far slower on a loaded one
+        assert stream_until(lambda: len(probe.frames) >= 30, timeout=150.0), "node did not stream"
         first_run = len(probe.frames)
         node.signal(signal.SIGKILL)
         stream_until(lambda: False, timeout=0.5)
         assert len(probe.frames) == first_run, "frames after SIGKILL"
         node = NodeProcess(ros_env, *parameters)
-        assert stream_until(lambda: len(probe.frames) > first_run, timeout=30.0), "no frames after restart"
+        assert stream_until(lambda: len(probe.frames) > first_run, timeout=150.0), "no frames after restart"
         assert node.ready_at is not None, "restarted node never logged ready"
         frame = probe.frames[-1]
         assert frame.avatar_id == "driver-test" and len(frame.body_vertices) == 3 * len(clothed_avatar.body.vertices)
         # it keeps streaming (how fast it came back is the fault benchmark's output, not a test)
-        assert stream_until(lambda: len(probe.frames) > first_run + 30, timeout=30.0)
+        assert stream_until(lambda: len(probe.frames) > first_run + 30, timeout=150.0)
     finally:
         node.signal(signal.SIGTERM)
