@@ -16,9 +16,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
 @pytest.mark.skipif(not PHOTO.exists(), reason="Debian opencv-doc (messi5.jpg) is installed by scripts/install_mediapipe.sh")
-def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, tmp_path):
+def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, executor, tmp_path):
     import cv2
-    import rclpy
     from cha_msgs.msg import AvatarFrame
     from rclpy.node import Node
     from sensor_msgs.msg import Image
@@ -28,7 +27,7 @@ def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, tmp_pat
     from cha_ros.node_tools import NEWEST_ONLY
 
     command = [str(REPO / ".venv/bin/cha"), "launch", str(REPO / "config/graph_saved_avatar.yaml"),
-               "--camera-topic", "/test_camera/image", "--timeout", "300",
+               "--camera-topic", "/test_camera/image", "--timeout", "420",
                "--set", f"recorder.output={tmp_path / 'session'}",
                "--set", f"rerun_bridge.output={tmp_path / 'live.rrd'}"]
     graph = subprocess.Popen(command, cwd=REPO, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -37,9 +36,11 @@ def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, tmp_pat
     publisher = node.create_publisher(Image, "/test_camera/image", NEWEST_ONLY)
     received = []
     node.create_subscription(AvatarFrame, "/avatar_frame", received.append, NEWEST_ONLY)
+    executor.add_node(node)
     photo = np.ascontiguousarray(cv2.imread(str(PHOTO))[..., ::-1])
     try:
-        deadline = time.monotonic() + 60
+        # generous bounds: the graph's processes start in seconds on a quiet machine, far slower on a loaded one
+        deadline = time.monotonic() + 180
         while node.count_subscribers("/test_camera/image") < 3 and time.monotonic() < deadline:
             time.sleep(0.1)
         assert node.count_subscribers("/test_camera/image") >= 3, "hps, frame_selector and recorder subscribe"
@@ -52,9 +53,8 @@ def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, tmp_pat
             publisher.publish(array_to_image(photo, node.get_clock().now().to_msg(), "camera"))
             end = time.monotonic() + 0.2
             while time.monotonic() < end:
-                rclpy.spin_once(node, timeout_sec=0.05)
+                executor.spin_once(timeout_sec=0.05)
     finally:
-        node.destroy_node()
         os.killpg(graph.pid, 2)
         output, _ = graph.communicate(timeout=30)
     assert graph.returncode == 0, output[-3000:]
