@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
@@ -23,7 +22,7 @@ import numpy as np
 from cha_core.plotting import saved_figure
 
 __all__ = ["REPO_ROOT", "SAMBA_DIR", "SHARED_DATA", "Column", "ResultCache", "digest", "format_table", "missing_data",
-           "nan_if_missing", "saved_figure", "use_repo_anny_cache"]
+           "nan_if_missing", "saved_figure"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -35,12 +34,6 @@ SAMBA_DIR = SHARED_DATA / "vlasic_samba"
 def missing_data(path: Path, what: str) -> str:
     """The line a benchmark prints when the optional data it would read is absent."""
     return f"{what} skipped: optional data not found at {path} (../shared/data beside the repository)"
-
-
-def use_repo_anny_cache() -> None:
-    """Point anny at the repository's model cache (.cache/anny) unless ANNY_CACHE_DIR is set;
-    call before anny is imported."""
-    os.environ.setdefault("ANNY_CACHE_DIR", str(REPO_ROOT / ".cache" / "anny"))
 
 
 # ---------------------------------------------------------------- tables

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cha_bench.common import Column, format_table, saved_figure, use_repo_anny_cache
+from cha_bench.common import Column, format_table, saved_figure
 from cha_core.avatar.model import Avatar, GarmentData, MeshData
 from cha_core.config import config_from_yaml
 from cha_core.effects.analysis import analyze_garments
@@ -274,7 +274,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.frames < 2:
         parser.error("--frames must be >= 2")
-    use_repo_anny_cache()
     import torch
     from tqdm import tqdm
 

@@ -44,7 +44,7 @@ import pymeshlab
 import torch
 import trimesh
 
-from cha_bench.common import SAMBA_DIR, Column, format_table, missing_data, saved_figure, use_repo_anny_cache
+from cha_bench.common import SAMBA_DIR, Column, format_table, missing_data, saved_figure
 from cha_core.recovery.edge_collapse import EdgeCollapseConfig, collapse_edges
 from cha_core.recovery.rest_state import RecoveryConfig, RecoveryResult, recover_rest_state
 from cha_core.garments.geometry import largest_component, smooth_field, triangle_quality, vertex_normals
@@ -277,7 +277,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip", nargs="*", default=[], choices=["synthetic", "samba", "decimation"])
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    use_repo_anny_cache()
     config = RecoveryConfig()
 
     if "synthetic" not in args.skip:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cha_bench.common import Column, format_table, saved_figure, use_repo_anny_cache
+from cha_bench.common import Column, format_table, saved_figure
 from cha_core.separation.classify import (ClassifyConfig, KeyframeView, label_vertices, one_hot_probabilities,
                                           pose_into_keyframes, vertex_class_scores)
 from cha_core.metrics.segmentation import confusion_matrix, segmentation_scores
@@ -229,7 +229,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    use_repo_anny_cache()
     import torch
 
     torch.set_num_threads(max(1, args.threads))

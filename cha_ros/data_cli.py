@@ -13,7 +13,6 @@ otherwise it generates them in memory, and writes <out>/contact_sheet.png.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 
@@ -63,7 +62,6 @@ def main(argv: list[str] | None = None) -> int:
 
         return demo_main(argv[1:])
     arguments = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     if arguments.command == "preview":
         samples, titles = preview_samples(arguments.data, arguments.subjects, arguments.seed, arguments.resolution)
         path = write_contact_sheet(arguments.out / "contact_sheet.png", samples, titles)

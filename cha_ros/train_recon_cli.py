@@ -10,7 +10,6 @@ the model part to cha_core/recon/weights/.
 from __future__ import annotations
 
 import argparse
-import os
 import shlex
 import sys
 from dataclasses import asdict, replace
@@ -69,7 +68,6 @@ def _stage(trainer: NormalTrainer | ImplicitTrainer, checkpoint: Path, resume: b
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = _parser().parse_args(argv)
-    os.environ.setdefault("ANNY_CACHE_DIR", str(Path(__file__).resolve().parents[2] / ".cache" / "anny"))
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
     progress = not args.no_progress

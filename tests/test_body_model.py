@@ -9,16 +9,12 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-os.environ.setdefault("ANNY_CACHE_DIR", str(ROOT / ".cache" / "anny"))
 
 from cha_core.avatar.model import load_avatar, save_avatar  # noqa: E402
-from cha_core.body.anny_backend import ANNY_TO_CANONICAL, AnnyBody  # noqa: E402
+from cha_core.body.anny_backend import ANNY_TO_CANONICAL, AnnyBody, anny_cache_dir  # noqa: E402
 from cha_core.avatar.body_avatar import make_body_avatar  # noqa: E402
 from cha_core.body.kinematics import axis_angle_to_matrix, linear_blend_skinning  # noqa: E402
 
-CACHE = Path(os.environ["ANNY_CACHE_DIR"])
-pytestmark = pytest.mark.skipif(not any(CACHE.glob("v*/build_compact_model_data_*.safetensors")),
-                                reason=f"anny cache not built in {CACHE} (scripts/setup.sh builds it)")
 
 PHENOTYPE = {"gender": 0.3, "age": 0.6, "muscle": 0.5, "weight": 0.7, "height": 0.2, "proportions": 0.5}
 
@@ -120,8 +116,11 @@ def test_rejects_bad_phenotype(body):
         body.forward(None, torch.eye(3).repeat(1, 5, 1, 1))
 
 
-def test_build_cache_loads_a_present_cache_instead_of_rebuilding_it():
+def test_build_cache_leaves_a_present_cache_alone(body):
+    cache = anny_cache_dir()  # built by the `body` fixture if it was not there
+    cache_files = {path: path.stat().st_mtime_ns for path in cache.rglob("*") if path.is_file()}
     result = subprocess.run([sys.executable, "-c", "from cha_core.body.anny_backend import build_cache; build_cache()"],
                             cwd=ROOT, capture_output=True, text=True, timeout=120, env=dict(os.environ))
     assert result.returncode == 0, result.stderr
     assert "anny cache present" in result.stdout and "anny ready: 104 bones" in result.stdout
+    assert cache_files and {path: path.stat().st_mtime_ns for path in cache.rglob("*") if path.is_file()} == cache_files

@@ -1,11 +1,9 @@
 """2D clothing segmentation: network, crops, augmentation, metrics, a few training steps, the shipped model."""
-import os
 
 import numpy as np
 import pytest
 import torch
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
 from cha_core.metrics.segmentation import confusion_matrix, segmentation_scores
 from cha_core.separation.seg_augment import AugmentConfig, augment_batch
@@ -113,9 +111,8 @@ def test_seg_set_loads_with_every_class_of_the_data_engine(seg_set):
     assert set(train.subject) == {0} and set(validation.subject) == {1}
 
 
-def test_a_few_training_steps_lower_the_loss(seg_set):
+def test_a_few_training_steps_lower_the_loss(seg_set, one_torch_thread):
     images = load_seg_images(seg_set)
-    torch.set_num_threads(1)
     trainer = SegTrainer(images, model_config=SegmentationNetConfig(input_size=48, base_channels=8, levels=3),
                          train_config=SegTrainConfig(steps=40, batch=6, learning_rate=5e-3, seed=1),
                          augment_config=AugmentConfig(zoom=(0.9, 1.1), rotation_deg=3.0, background_probability=0.5))
@@ -151,7 +148,6 @@ def test_train_command_resumes_and_ships(seg_set, tmp_path):
     assert Segmenter.load(tmp_path / "ship.pt").predict(np.zeros((40, 40, 3), np.uint8)).shape == (CLASS_COUNT, 40, 40)
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped segmentation checkpoint")
 def test_shipped_model_segments_unseen_subjects(seg_set):
     """The shipped network on the test set's subjects (seed 777, not in its training set)."""
     segmenter = Segmenter.load()

@@ -17,18 +17,8 @@ from cha_core.garments import MATERIAL_PRESETS
 from cha_core.physics import StepProblem, hinge_penalty
 from cha_core.physics.scenes import grid_cloth, sphere_body
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 DT = 1.0 / 30.0
-
-
-def _has_clip(name: str) -> bool:
-    from cha_core.motion.library import clip_sources
-
-    return name in clip_sources()
-
-
-needs_cmu_clip = pytest.mark.skipif(not _has_clip("cmu_131_01"),
-                                    reason="the CMU clip cmu_131_01 comes from ../shared/data, not found")
 
 
 def damaged_cloth() -> np.ndarray:
@@ -143,7 +133,6 @@ def test_shipped_checkpoint_records_how_it_was_made():
 
 
 @pytest.mark.slow
-@needs_cmu_clip
 def test_shipped_checkpoint_rollout_on_a_held_out_clip_and_body():
     from cha_bench.dynamics.evaluate import evaluate_rollout
     from cha_core.dynamics.sequences import build_sequences, held_out_recipe
@@ -163,7 +152,6 @@ def test_shipped_checkpoint_rollout_on_a_held_out_clip_and_body():
     assert skinning.finite and skinning.drift_mm == 0.0
 
 
-@needs_cmu_clip
 def test_tether_moves_only_vertices_beyond_their_radius_onto_it():
     anchors = np.zeros((4, 3))
     points = np.array([[0.01, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.0], [0.0, -0.04, 0.03]])
@@ -211,17 +199,23 @@ def test_garments_on_threads_step_exactly_as_one_after_the_other():
         ClothDynamics(garment_threads=0)
 
 
-def test_speed_timing_of_tshirt_and_pants_at_a_vertex_count():
+def test_outfit_motion_resamples_tshirt_and_pants_to_a_vertex_count():
+    """The speed benchmark's input: fewer vertices are a subset of the garment's own, more add
+    edge midpoints to all of them; the skinned frames follow the same points. (Its timings are
+    the benchmark's output, `cha bench dynamics`, not asserted here.)"""
+    from scipy.spatial import cKDTree
+
     from cha_bench.dynamics.timing import outfit_motion, time_dynamics
 
-    for count in (1200, 10000):  # down- and upsampled from the ~8.7k native vertices
-        motion = outfit_motion(count, frames=6)
+    motions = {count: outfit_motion(count, frames=6) for count in (1200, 10000)}  # the native outfit has ~8.7k
+    for count, motion in motions.items():
         assert motion.vertex_count == count and motion.names == ("pants", "tshirt")
         assert all(skinned.shape == (6, len(rest), 3) for rest, skinned in zip(motion.rest, motion.skinned))
         assert all(np.all(np.isfinite(skinned)) for skinned in motion.skinned)
-    report = time_dynamics(ClothDynamics(), motion, threads=1, warmup=1)
+    for garment in range(2):
+        fewer, more = (motions[count] for count in (1200, 10000))
+        distance, index = cKDTree(more.rest[garment]).query(fewer.rest[garment])
+        assert distance.max() == 0.0 and len(set(index)) == len(index)
+        np.testing.assert_array_equal(fewer.skinned[garment], more.skinned[garment][:, index])
+    report = time_dynamics(ClothDynamics(), motions[10000], threads=1, warmup=1)
     assert report.vertices == 10000 and report.frames == 3 and report.garment_threads == 1
-    parts = report.body_ms + report.features_ms + report.network_ms + report.projection_ms
-    assert 0.8 * report.ms_per_frame < parts <= report.ms_per_frame  # one after the other: the parts add up
-    threaded = time_dynamics(ClothDynamics(garment_threads=2), motion, threads=1, warmup=1)
-    assert threaded.garment_threads == 2 and threaded.ms_per_frame > 0

@@ -3,7 +3,6 @@ forced overrides, reasons, the cheap paths and the planned stepper."""
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from cha_bench.effects import Run, Scene, layer_violation_percent
@@ -20,12 +19,7 @@ RADIUS = 0.15
 BODY = sphere_body(RADIUS, subdivisions=3)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def shell(name, offset, y_range=(-1.0, 1.0), layer=0, subdivisions=3):

@@ -5,7 +5,6 @@ malformed messages are dropped with an ERROR on /diagnostics while the nodes kee
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 
@@ -13,13 +12,11 @@ import numpy as np
 import pytest
 import trimesh
 
-os.environ.setdefault("ANNY_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".cache", "anny"))
 
-from conftest import REPO, spin_until  # noqa: E402
+from helpers import REPO, demo_keyframe_set, spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from test_reconstructor_node import demo_keyframe_set  # noqa: E402
 
 from cha_core.avatar import MeshData, load_avatar  # noqa: E402
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message, mesh_from_msg, mesh_to_msg  # noqa: E402

@@ -41,7 +41,7 @@ from tqdm import tqdm
 from cha_core.data.loaders import ReconDataset
 from cha_core.recon.dataset import PrepareConfig, SubjectCache, prepare_set
 from cha_core.recon.groundtruth import ClothedSurface
-from cha_bench.common import Column, ResultCache, format_table, missing_data, saved_figure, use_repo_anny_cache
+from cha_bench.common import Column, ResultCache, format_table, missing_data, saved_figure
 from cha_bench.recon.samba import (SAMBA_DIR, fit_body, keyframe_choice, load_samba, pool_frames,
                                    render_views, samba_frames)
 from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, ReconstructedMesh, Reconstructor, make_keyframes
@@ -379,7 +379,6 @@ def samba_rows(args, renderer: Renderer, reconstructors: dict[str, Reconstructor
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    use_repo_anny_cache()
     torch.set_num_threads(max(1, args.threads))
     reconstructors = {fusion: Reconstructor.shipped(fusion, args.weights) for fusion in ("attention", "average")}
     image_size = torch.load(Path(args.weights) / "implicit.pt", map_location="cpu",

@@ -18,9 +18,12 @@ the rest pose as reference (``anny.utils.kinematics.forward_kinematic``).
 
 ``build_cache()`` (run by scripts/setup.sh) builds anny's model cache in
 ``ANNY_CACHE_DIR`` (about 2-3 minutes and ~830 MB on a fresh machine; seconds when present).
+Unset, ``ANNY_CACHE_DIR`` defaults to the repository's ``.cache/anny`` (REPO_ANNY_CACHE) in every
+process that loads anny through this module, whatever its working directory.
 """
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -36,12 +39,21 @@ ANNY_TO_CANONICAL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]
 DEFAULT_SKIN_INFLUENCES = 8
 """Bones kept per vertex: anny stores 9, the 9th weighs at most 0.001."""
 
+REPO_ANNY_CACHE = Path(__file__).resolve().parents[2] / ".cache" / "anny"
+
+
+def anny_cache_dir() -> Path:
+    """The cache anny will use: ANNY_CACHE_DIR, set to REPO_ANNY_CACHE when unset. anny reads the
+    variable when it is first imported, so call this before importing it."""
+    return Path(os.environ.setdefault("ANNY_CACHE_DIR", str(REPO_ANNY_CACHE)))
+
 
 def load_anny(dtype: torch.dtype = torch.float64):
     """anny's default full-body model (rig "anny", 104 bones, 13,718 vertices) from the cache.
 
-    The cache directory is ``ANNY_CACHE_DIR`` (read by anny when it is imported).
+    The cache directory is anny_cache_dir().
     """
+    anny_cache_dir()
     import anny
 
     return anny.Anny().to(dtype)
@@ -187,7 +199,8 @@ class AnnyBody(BodyModel):
 
 
 def build_cache() -> float:
-    """Build (or load) anny's model cache in ANNY_CACHE_DIR; return the seconds it took."""
+    """Build (or load) anny's model cache in anny_cache_dir(); return the seconds it took."""
+    anny_cache_dir()
     from anny.paths import get_anny_cache_path
 
     cache = Path(get_anny_cache_path())
