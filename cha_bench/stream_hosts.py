@@ -77,7 +77,7 @@ def feed(frames_dir: Path, log: Path, seconds: float, rate_hz: float = 30.0) -> 
     import rclpy
     from rclpy.node import Node
 
-    from cha_bench.stream import demo_frames_cached
+    from cha_bench.stream_frames import demo_frames_cached
     from cha_ros.conversions import avatar_frame_to_msg, body_params_to_msg, get_message, ns_to_stamp
     from cha_ros.stream_sender import STREAM_QOS
 
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
 
     losses = [float(value) / 100.0 for value in args.phases.split(",")]
     args.out.mkdir(parents=True, exist_ok=True)
-    from cha_bench.stream import demo_frames_cached
+    from cha_bench.stream_frames import demo_frames_cached
 
     demo_frames_cached("network+global", args.out)  # computed once here, not in the namespace
     tag = os.getpid() % 10000

@@ -13,7 +13,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-from tests.conftest import REPO
+from helpers import REPO
 
 SUBSTRATE = ("plotting", "config", "body", "avatar", "garments", "drive", "render", "physics", "metrics", "motion",
              "data")
