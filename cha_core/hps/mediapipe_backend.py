@@ -58,12 +58,15 @@ class PoseDetection:
 
     image: (33, 2) pixel coordinates (u, v) with pixel centres at integers (OpenCV);
     world: (33, 3) metres, hip-centred, x right, y down, z away from the camera;
-    visibility: (33,) in [0, 1].
+    visibility: (33,) in [0, 1];
+    mask: (H, W) float32 person probability in [0, 1] (MediaPipe's segmentation), or None when
+    the detector runs without segmentation.
     """
 
     image: np.ndarray
     world: np.ndarray
     visibility: np.ndarray
+    mask: np.ndarray | None = None
 
 
 class MediaPipePose:
@@ -73,10 +76,12 @@ class MediaPipePose:
         model: 'lite', 'full' or 'heavy'.
         static_image_mode: detect in every frame (True) or track between frames (False, video).
         min_detection_confidence, min_tracking_confidence: MediaPipe's thresholds.
+        segmentation: also return MediaPipe's person mask (PoseDetection.mask).
     """
 
     def __init__(self, model: str = "full", static_image_mode: bool = False,
-                 min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5):
+                 min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5,
+                 segmentation: bool = False):
         if model not in MODEL_COMPLEXITIES:
             raise ValueError(f"model must be one of {', '.join(MODEL_COMPLEXITIES)}, got {model!r}")
         try:
@@ -84,7 +89,7 @@ class MediaPipePose:
         except ImportError as error:
             raise ImportError("mediapipe is not installed: run scripts/install_mediapipe.sh") from error
         self._pose = pose.Pose(static_image_mode=static_image_mode, model_complexity=MODEL_COMPLEXITIES[model],
-                               smooth_landmarks=not static_image_mode, enable_segmentation=False,
+                               smooth_landmarks=not static_image_mode, enable_segmentation=segmentation,
                                min_detection_confidence=min_detection_confidence,
                                min_tracking_confidence=min_tracking_confidence)
 
@@ -111,7 +116,8 @@ class MediaPipePose:
         pixels = normalised * np.array([width, height]) - 0.5
         if world.shape != (len(MEDIAPIPE_LANDMARKS), 3) or not np.all(np.isfinite(world)):
             return None
-        return PoseDetection(pixels, world, np.clip(visibility, 0.0, 1.0))
+        mask = None if result.segmentation_mask is None else np.asarray(result.segmentation_mask, np.float32)
+        return PoseDetection(pixels, world, np.clip(visibility, 0.0, 1.0), mask)
 
 
 @dataclass
@@ -129,6 +135,9 @@ class HpsConfig:
     """A warm fit whose landmark residual exceeds this is redone as a full fit."""
     assumed_vertical_fov_deg: float = 50.0
     """Vertical field of view assumed for the translation when no intrinsics are given."""
+    segmentation: bool = False
+    """Run MediaPipe's person segmentation too (the mask the shape estimate and the silhouette
+    refinement use)."""
     fit: FitConfig = field(default_factory=FitConfig)
 
 
@@ -235,7 +244,8 @@ class MediaPipeHps:
         self.fitter = KeypointFitter(keypoint_model, self.config.fit)
         self.detector = detector or MediaPipePose(self.config.model, self.config.static_image_mode,
                                                   self.config.min_detection_confidence,
-                                                  self.config.min_tracking_confidence)
+                                                  self.config.min_tracking_confidence,
+                                                  self.config.segmentation)
         self.previous: FitResult | None = None
         self.frames_since_keyframe = 0
 
