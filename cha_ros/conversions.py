@@ -293,12 +293,14 @@ class KeyframeInputs:
     transl: np.ndarray
 
 
-def keyframe_inputs_from_msg(msg) -> KeyframeInputs:
+def keyframe_inputs_from_msg(msg, assumed_vertical_fov_deg: float | None = None) -> KeyframeInputs:
     """KeyframeInputs from cha_msgs/KeyframeSet; raises ValueError if malformed.
 
     Each image is cropped to the largest square (side min(W, H)) centred as near as the image
     allows on the projected body root, and its intrinsics shifted by the crop offset. The
-    intrinsics come from the camera info (K) or, if that is empty, from a pinhole BodyParams.
+    intrinsics come from the camera info (K), else from a pinhole BodyParams, else (a camera
+    without CameraInfo whose HPS published weak perspective) the K of assumed_vertical_fov_deg
+    that the HPS backend placed the body with; None rejects such a frame.
     """
     from cha_core.render import Camera
 
@@ -318,9 +320,15 @@ def keyframe_inputs_from_msg(msg) -> KeyframeInputs:
         params = body_params_from_msg(params_msg)
         intrinsics = _array(info.k, np.float64)
         if not intrinsics.size or not np.any(intrinsics):
-            if params_msg.camera_model != params_msg.CAMERA_PINHOLE:
-                raise ValueError(f"frame {index} has neither a camera info K nor pinhole body parameters")
-            intrinsics = _array(params_msg.intrinsics, np.float64)
+            if params_msg.camera_model == params_msg.CAMERA_PINHOLE:
+                intrinsics = _array(params_msg.intrinsics, np.float64)
+            elif assumed_vertical_fov_deg is not None:
+                from cha_core.hps.mediapipe_backend import assumed_intrinsics
+
+                intrinsics = assumed_intrinsics(width, height, assumed_vertical_fov_deg).ravel()
+            else:
+                raise ValueError(f"frame {index} has neither a camera info K nor pinhole body parameters "
+                                 "(and no assumed field of view)")
         if intrinsics.size != 9 or not np.all(np.isfinite(intrinsics)):
             raise ValueError(f"frame {index} intrinsics must be 9 finite values, got {intrinsics.size}")
         if info.width and (info.width, info.height) != (width, height):

@@ -14,10 +14,14 @@ Graph YAML format:
         required: true              # default true: a non-zero exit stops the graph (exit 1)
         exit_ends_graph: false      # true: exit 0 ends the graph (after grace_s) with exit 0
         when: always                # always | bag (only with --bag) | camera (only without --bag)
+                                    # | recorded_body (--bag whose bag has recorded body parameters)
+                                    # | estimated_body (no --bag, or a bag without them)
 
 Parameter values may use ${bag}, ${camera_topic} and ${namespace}, replaced by the command
 line values. With --bag, nodes with `when: bag` run (when the graph has none, a bag_player
-node replaying the bag is added) and every node gets use_sim_time:=true. With
+node replaying the bag is added) and every node gets use_sim_time:=true. A bag "has
+recorded body parameters" when one of its topics has type cha_msgs/msg/BodyParams (most users'
+bags hold camera topics only); the launcher prints which case it found. With
 --camera-topic T every node gets the remap camera_topic:=T. --set node.param=value
 overrides a parameter of one node (repeatable). Exit codes: 0 when the graph ended normally
 or by Ctrl-C/SIGTERM, 1 when a required node failed, 124 when --timeout expired.
@@ -42,7 +46,8 @@ import yaml
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO / "config"
-WHEN_VALUES = ("always", "bag", "camera")
+WHEN_VALUES = ("always", "bag", "camera", "recorded_body", "estimated_body")
+BODY_PARAMS_TYPE = "cha_msgs/msg/BodyParams"
 COLOURS = ("\033[36m", "\033[32m", "\033[33m", "\033[35m", "\033[34m", "\033[91m", "\033[92m", "\033[96m")
 RESET = "\033[0m"
 STOP_GRACE_S = 5.0
@@ -238,10 +243,22 @@ def default_bag_player(bag: str) -> dict:
             "params": {"bag": bag}, "exit_ends_graph": True}
 
 
+def recorded_body_topics(bag: str) -> list[str]:
+    """Topics of a bag that carry recorded body parameters (cha_msgs/msg/BodyParams)."""
+    from cha_ros.bag import BagReader
+
+    return sorted(topic for topic, (type_name, _) in BagReader(bag).topics().items() if type_name == BODY_PARAMS_TYPE)
+
+
 def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = None,
                 namespace: str = "", overrides: list[str] = (),
-                python: str = sys.executable, config_dir: Path = CONFIG_DIR) -> list[ProcessSpec]:
-    """Process specs of a parsed graph for one mode (bag replay or live camera)."""
+                python: str = sys.executable, config_dir: Path = CONFIG_DIR,
+                recorded_body: bool = True) -> list[ProcessSpec]:
+    """Process specs of a parsed graph for one mode (bag replay or live camera).
+
+    recorded_body: whether the bag has recorded body parameters (selects `when: recorded_body`
+    over `when: estimated_body` nodes; ignored without a bag).
+    """
     nodes = list(graph.get("nodes") or [])
     if not nodes:
         raise ValueError("graph has no nodes")
@@ -264,7 +281,9 @@ def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = 
         when = node.get("when", "always")
         if when not in WHEN_VALUES:
             raise ValueError(f"node {node['name']}: when must be one of {WHEN_VALUES}, got {when!r}")
-        if (when == "bag" and not bag) or (when == "camera" and bag):
+        replayed = bool(bag) and recorded_body
+        if (when == "bag" and not bag) or (when == "camera" and bag) or (when == "recorded_body" and not replayed) \
+                or (when == "estimated_body" and replayed):
             continue
         argv = [python, "-m", node["module"], "--ros-args", "-r", f"__node:={node['name']}"]
         node_namespace = _join_namespace(namespace, node.get("namespace", ""))
@@ -322,8 +341,15 @@ def main(argv: list[str] | None = None) -> int:
         graph_path = CONFIG_DIR / options.graph
     try:
         graph = yaml.safe_load(graph_path.read_text()) or {}
+        recorded = recorded_body_topics(options.bag) if options.bag else []
+        if options.bag:
+            print(f"cha launch: {options.bag} " + (f"has recorded body parameters ({', '.join(recorded)}): "
+                                                   "they are replayed" if recorded else
+                                                   "has no recorded body parameters (camera topics only): "
+                                                   "the body is estimated from the images"), flush=True)
         specs = build_specs(graph, bag=options.bag, camera_topic=options.camera_topic,
-                            namespace=options.namespace, overrides=options.overrides)
+                            namespace=options.namespace, overrides=options.overrides,
+                            recorded_body=bool(recorded))
     except (OSError, ValueError, yaml.YAMLError) as error:
         print(f"cha launch: {error}", file=sys.stderr)
         return 2

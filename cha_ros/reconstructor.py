@@ -60,6 +60,9 @@ class ReconstructorNode(Node):
         implicit = load_implicit(implicit_path)
         if implicit.config.fusion != fusion:
             raise ValueError(f"{implicit_path} was trained with {implicit.config.fusion} fusion, not {fusion}")
+        self.assumed_vertical_fov_deg = declare(
+            self, "assumed_vertical_fov_deg", 50.0,
+            "vertical field of view (degrees) of keyframes without camera info or pinhole parameters (as hps assumes)")
         self.reconstructor = Reconstructor(load_normal_net(normal_path), implicit, extraction,
                                            padding=declare(self, "padding", 0.15,
                                                            "metres around the body box searched for clothing"))
@@ -76,7 +79,7 @@ class ReconstructorNode(Node):
         self.worker = LatestWorker("reconstructor", self.reconstruct, self.on_failure, settle_s, Renderer)
 
     def on_keyframes(self, msg: KeyframeSet) -> None:
-        inputs = keyframe_inputs_from_msg(msg)
+        inputs = keyframe_inputs_from_msg(msg, self.assumed_vertical_fov_deg)
         replaced = self.worker.submit((inputs, msg.header.stamp))
         self.get_logger().info(f"queued {len(inputs.images)} keyframes"
                                + (" (replacing a set still waiting)" if replaced else ""))

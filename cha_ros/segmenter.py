@@ -61,6 +61,9 @@ class SegmenterNode(Node):
         if self.keyframe_sets_kept < 1:
             raise ValueError(f"keyframe_sets_kept must be >= 1, got {self.keyframe_sets_kept}")
         declare_torch_threads(self)
+        self.assumed_vertical_fov_deg = declare(
+            self, "assumed_vertical_fov_deg", 50.0,
+            "vertical field of view (degrees) of keyframes without camera info or pinhole parameters (as hps assumes)")
         self.segmenter = Segmenter.load(Path(weights) if weights else DEFAULT_WEIGHTS)
         self.body_avatar = load_avatar(body_avatar) if body_avatar else make_body_avatar(None, "mean_body")
         self.keyframe_sets: OrderedDict[int, KeyframeInputs] = OrderedDict()
@@ -77,7 +80,7 @@ class SegmenterNode(Node):
         self.worker = LatestWorker("segmenter", self.separate, self.on_failure, context=Renderer)
 
     def on_keyframes(self, msg: KeyframeSet) -> None:
-        self.keyframe_sets[stamp_to_ns(msg.header.stamp)] = keyframe_inputs_from_msg(msg)
+        self.keyframe_sets[stamp_to_ns(msg.header.stamp)] = keyframe_inputs_from_msg(msg, self.assumed_vertical_fov_deg)
         while len(self.keyframe_sets) > self.keyframe_sets_kept:
             self.keyframe_sets.popitem(last=False)
         self.start_if_paired()

@@ -29,17 +29,17 @@ nodes:
                              /avatar_frame:2]
       wait_timeout_s: 30.0
 
-  # Replay of the bag's recorded parameters; MediaPipe on a live camera.
+  # Replay of the bag's recorded parameters; MediaPipe on a live camera or a camera-only bag.
   - name: hps
     module: cha_ros.hps_node
-    when: bag
+    when: recorded_body
     params_files: [hps.yaml]
     params:
       backend: replay
 
   - name: hps
     module: cha_ros.hps_node
-    when: camera
+    when: estimated_body
     params_files: [hps.yaml]
     params:
       backend: mediapipe

@@ -393,6 +393,19 @@ class KeypointFitter:
         points = joints[self.point_joint] + np.einsum("pij,pj->pi", world[self.point_joint], self.point_offset)
         return joints, world, points
 
+    def point_jacobian(self, rotations: np.ndarray, transl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (P, 3) and their Jacobian (P, 3, 69) with respect to the local rotation increments
+        R_j <- R_j exp(d_j) of the 22 joints (66) and transl (3)."""
+        joints, world, points = self.forward(rotations, transl)
+        lever = points[:, None, :] - joints[None, :, :]
+        # d point / d d_j = -[p - p_j]x R_j (world rotation of joint j) for the joints it moves with.
+        rotation_jacobian = -_skew(lever) @ world[None]
+        rotation_jacobian *= self._moves[:, :, None, None]
+        jacobian = np.empty((len(points), 3, self.PARAMETERS))
+        jacobian[:, :, :66] = rotation_jacobian.transpose(0, 2, 1, 3).reshape(len(points), 3, 66)
+        jacobian[:, :, 66:] = np.eye(3)
+        return points, jacobian
+
     def points(self, global_orient: np.ndarray, body_pose: np.ndarray, transl: np.ndarray) -> np.ndarray:
         """(P, 3) fitted points for axis-angle parameters (global_orient (3,), body_pose (21, 3), transl (3,))."""
         pose = np.concatenate([np.reshape(global_orient, (1, 3)), np.reshape(body_pose, (21, 3))])
@@ -423,16 +436,9 @@ class KeypointFitter:
 
         Parameters are the local rotation increments of the 22 joints (66) and transl (3).
         """
-        joints, world, points = self.forward(rotations, transl)
+        points, data_jacobian = self.point_jacobian(rotations, transl)
         point_count = len(points)
-        lever = points[:, None, :] - joints[None, :, :]
-        # d point / d d_j = -[p - p_j]x R_j (world rotation of joint j) for the joints it moves with.
-        rotation_jacobian = -_skew(lever) @ world[None]
-        rotation_jacobian *= self._moves[:, :, None, None]
-        data_jacobian = np.empty((point_count, 3, self.PARAMETERS))
-        data_jacobian[:, :, :66] = rotation_jacobian.transpose(0, 2, 1, 3).reshape(point_count, 3, 66)
-        data_jacobian[:, :, 66:] = np.eye(3)
-        data_jacobian *= sqrt_weights[:, None, None]
+        data_jacobian = data_jacobian * sqrt_weights[:, None, None]
         data_jacobian = data_jacobian.reshape(-1, self.PARAMETERS)
         data_residual = ((points - targets) * sqrt_weights[:, None]).reshape(-1)
         # einsum, not BLAS: these products are small, and threaded BLAS stalls on a busy machine.

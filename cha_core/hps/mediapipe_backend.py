@@ -28,6 +28,7 @@ from cha_core.body.smplx_layout import SmplxParams
 from cha_core.hps.fitting import (FIT_LANDMARKS, LANDMARK_INDEX, MEDIAPIPE_LANDMARKS, BodyKeypointModel, FitConfig,
                                   FitResult, KeypointFitter, keypoint_model_from_avatar, landmark_targets,
                                   landmarks_to_smplx)
+from cha_core.hps.refine import RefineConfig, RefinedPose, SilhouetteRefiner
 from cha_core.hps.replay import CAMERA_PINHOLE, CAMERA_WEAK_PERSPECTIVE, BodyEstimate
 
 MIN_IMAGE_SIDE = 32
@@ -138,7 +139,11 @@ class HpsConfig:
     segmentation: bool = False
     """Run MediaPipe's person segmentation too (the mask the shape estimate and the silhouette
     refinement use)."""
+    refine_silhouette: bool = False
+    """Refine every frame's pose against MediaPipe's person mask (cha_core.hps.refine; needs
+    segmentation)."""
     fit: FitConfig = field(default_factory=FitConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
 
 @dataclass
@@ -147,7 +152,8 @@ class HpsFrame:
 
     intrinsics_used: (3, 3) K the translation was solved with (given or assumed);
     projected: (L, 2) pixels of the fitted FIT_LANDMARKS; detect_ms / fit_ms wall-clock times;
-    full_fit: whether this frame ran a full (keyframe) fit.
+    full_fit: whether this frame ran a full (keyframe) fit; refined: the silhouette refinement
+    (its ms included in fit_ms) or None.
     """
 
     estimate: BodyEstimate
@@ -158,6 +164,7 @@ class HpsFrame:
     detect_ms: float
     fit_ms: float
     full_fit: bool
+    refined: RefinedPose | None = None
 
 
 def assumed_intrinsics(width: int, height: int, vertical_fov_deg: float) -> np.ndarray:
@@ -229,18 +236,28 @@ class MediaPipeHps:
         keypoint_model: the body's keypoint model; built from the default anny body if None
             (loads anny, ~1-3 s).
         detector: a MediaPipePose to use (built from config if None).
+        refiner: the SilhouetteRefiner of keypoint_model's body (config.refine_silhouette); built
+            from the default body when both are None.
     """
 
     def __init__(self, config: HpsConfig | None = None, keypoint_model: BodyKeypointModel | None = None,
-                 detector: MediaPipePose | None = None):
+                 detector: MediaPipePose | None = None, refiner: SilhouetteRefiner | None = None):
         self.config = config or HpsConfig()
         if self.config.keyframe_interval < 1:
             raise ValueError(f"keyframe_interval must be >= 1, got {self.config.keyframe_interval}")
+        if self.config.refine_silhouette and not self.config.segmentation:
+            raise ValueError("refine_silhouette needs segmentation (the person mask)")
+        if self.config.refine_silhouette and refiner is None and keypoint_model is not None:
+            raise ValueError("refine_silhouette with a given keypoint_model needs the refiner of that body")
         if keypoint_model is None:
             from cha_core.body.body_avatar import make_body_avatar
 
-            keypoint_model, _ = keypoint_model_from_avatar(make_body_avatar(None, "hps-default"))
+            avatar = make_body_avatar(None, "hps-default")
+            keypoint_model, tpose_vertices = keypoint_model_from_avatar(avatar)
+            if self.config.refine_silhouette and refiner is None:
+                refiner = SilhouetteRefiner(avatar, keypoint_model, tpose_vertices, self.config.refine)
         self.keypoint_model = keypoint_model
+        self.refiner = refiner if self.config.refine_silhouette else None
         self.fitter = KeypointFitter(keypoint_model, self.config.fit)
         self.detector = detector or MediaPipePose(self.config.model, self.config.static_image_mode,
                                                   self.config.min_detection_confidence,
@@ -279,8 +296,7 @@ class MediaPipeHps:
             return None
         start = time.perf_counter()
         fit, full = self._fit(detection)
-        fit_ms = 1000.0 * (time.perf_counter() - start)
-        return self._frame(detection, fit, full, intrinsics, width, height, frame_id, detect_ms, fit_ms)
+        return self._frame(detection, fit, full, intrinsics, width, height, frame_id, detect_ms, start)
 
     def _fit(self, detection: PoseDetection) -> tuple[FitResult, bool]:
         targets, confidence = landmark_targets(detection.world, detection.visibility)
@@ -297,20 +313,25 @@ class MediaPipeHps:
         return fit, keyframe
 
     def _frame(self, detection: PoseDetection, fit: FitResult, full: bool, intrinsics: np.ndarray | None,
-               width: int, height: int, frame_id: str, detect_ms: float, fit_ms: float) -> HpsFrame:
-        _, confidence = landmark_targets(detection.world, detection.visibility)
+               width: int, height: int, frame_id: str, detect_ms: float, fit_start: float) -> HpsFrame:
+        targets, confidence = landmark_targets(detection.world, detection.visibility)
         rows = [LANDMARK_INDEX[name] for name in FIT_LANDMARKS]
         pixels = detection.image[rows]
         weights = np.where(confidence >= self.config.fit.min_confidence, confidence, 0.0)
         camera = intrinsics if intrinsics is not None else assumed_intrinsics(
             width, height, self.config.assumed_vertical_fov_deg)
         offset = solve_translation(fit.landmarks, pixels, weights, camera)
-        points = fit.landmarks + offset
-        transl = (fit.transl + offset).astype(np.float32)
+        points, transl = fit.landmarks + offset, fit.transl + offset
+        global_orient, body_pose, refined = fit.global_orient, fit.body_pose, None
+        if self.refiner is not None and detection.mask is not None:
+            refined = self.refiner.refine(fit, offset, targets, confidence, pixels, detection.mask, camera)
+            points, transl = refined.landmarks, refined.transl
+            global_orient, body_pose = refined.global_orient, refined.body_pose
+        fit_ms = 1000.0 * (time.perf_counter() - fit_start)
         _, joint_confidence = landmarks_to_smplx(detection.world, detection.visibility, self.keypoint_model)
         overall = float(np.median(joint_confidence) * np.exp(-fit.rms_mm / 100.0))
-        params = SmplxParams(global_orient=fit.global_orient.astype(np.float32),
-                             body_pose=fit.body_pose.astype(np.float32), transl=transl,
+        params = SmplxParams(global_orient=global_orient.astype(np.float32),
+                             body_pose=body_pose.astype(np.float32), transl=transl.astype(np.float32),
                              joint_confidence=joint_confidence.astype(np.float32), confidence=overall)
         if intrinsics is None and width == height:
             weak = weak_perspective_fit(points, pixels, weights, width, height).astype(np.float32)
@@ -318,4 +339,4 @@ class MediaPipeHps:
         else:
             estimate = BodyEstimate(params, CAMERA_PINHOLE, intrinsics=camera, frame_id=frame_id)
         estimate.validate()
-        return HpsFrame(estimate, detection, fit, camera, project(points, camera), detect_ms, fit_ms, full)
+        return HpsFrame(estimate, detection, fit, camera, project(points, camera), detect_ms, fit_ms, full, refined)

@@ -9,7 +9,8 @@ weight: shading changes it across one garment) and the image row (garments are c
 stacked; one person height spans `row_weight` x 100 Lab units); the two clusters with the
 most pixels are the garments (skin, hair and shoes cover less of a clothed person), the one
 whose pixels lie higher in the image is the top, the other the bottom. Each garment mask is
-cleaned like the person mask (largest component kept, no hole filling).
+cleaned like the person mask, keeping every component of at least a fifth of the largest
+(two trouser legs apart), without hole filling.
 """
 from __future__ import annotations
 
@@ -24,17 +25,19 @@ def _check_rgb(image: np.ndarray) -> np.ndarray:
     return image
 
 
-def largest_component(mask: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the largest 8-connected component of a bool mask (empty stays empty)."""
+def largest_component(mask: np.ndarray, keep_fraction: float = 1.0) -> np.ndarray:
+    """(H, W) bool: the largest 8-connected component of a bool mask, and every other component
+    with at least keep_fraction of its pixels (empty stays empty)."""
     labels, count = ndimage.label(mask, structure=np.ones((3, 3)))
     if count == 0:
         return np.zeros_like(mask, bool)
     sizes = np.bincount(labels.ravel())[1:]
-    return labels == 1 + int(np.argmax(sizes))
+    kept = np.flatnonzero(sizes >= keep_fraction * sizes.max()) + 1
+    return np.isin(labels, kept)
 
 
 def chroma_key_mask(image: np.ndarray, hue_deg: tuple[float, float] = (70.0, 170.0), min_saturation: float = 0.2,
-                    min_value: float = 0.15, cleanup_px: int = 2) -> np.ndarray:
+                    min_value: float = 0.15, cleanup_px: int = 1) -> np.ndarray:
     """(H, W) bool person (foreground) mask of an RGB image shot in front of a green screen.
 
     A pixel is screen when its hue lies in hue_deg (degrees, green is 120), its saturation is at
@@ -54,7 +57,7 @@ def chroma_key_mask(image: np.ndarray, hue_deg: tuple[float, float] = (70.0, 170
     return ndimage.binary_fill_holes(largest_component(person))
 
 
-def garment_masks(image: np.ndarray, person: np.ndarray, clusters: int = 4, row_weight: float = 0.4,
+def garment_masks(image: np.ndarray, person: np.ndarray, clusters: int = 3, row_weight: float = 0.4,
                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(top, bottom) (H, W) bool masks inside a person mask by colour clustering (module docstring)."""
     import cv2
@@ -81,7 +84,7 @@ def garment_masks(image: np.ndarray, person: np.ndarray, clusters: int = 4, row_
         mask = np.zeros(person.shape, bool)
         mask[person] = assignment == cluster
         masks.append(largest_component(ndimage.binary_closing(ndimage.binary_opening(mask, np.ones((3, 3), bool)),
-                                                                  np.ones((5, 5), bool)) & person))
+                                                                  np.ones((5, 5), bool)) & person, 0.2))
     return masks[0], masks[1]
 
 
