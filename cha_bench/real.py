@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cha_core.hps.shape import ShapeConfig
+
 DEFAULT_VIDEO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real_video" / "female-3-casual.mp4"
 PART_COLOURS = {"skin": (240, 170, 60), "hair": (240, 170, 60), "shoes": (240, 170, 60),
                 "upper_garment": (230, 40, 40), "lower_garment": (40, 90, 240), "dress": (160, 40, 200)}
@@ -193,7 +195,7 @@ def run_real(args, anny) -> int:
     from cha_core.hps.fitting import keypoint_model_from_avatar
     from cha_core.hps.mediapipe_backend import HpsConfig, MediaPipeHps, MediaPipePose
     from cha_core.hps.refine import SilhouetteRefiner
-    from cha_core.hps.shape import ShapeConfig, ShapeEstimator
+    from cha_core.hps.shape import ShapeEstimator
     from cha_core.metrics.masks import chroma_key_mask, garment_masks
     from cha_core.render import Renderer
 
@@ -225,7 +227,7 @@ def run_real(args, anny) -> int:
     for name in ("mean body", "mean body + refine", "estimated shape", "estimated shape + refine"):
         start = time.perf_counter()
         if name == "estimated shape":
-            estimator = ShapeEstimator(anny, ShapeConfig(assumed_vertical_fov_deg=args.fov))
+            estimator = ShapeEstimator(anny, shape_config(args))
             estimate = estimator.estimate(shape_keyframes(mean_fits, args.keyframes))
             print(f"estimated shape in {estimate.seconds:.1f} s from {args.keyframes} keyframes: "
                   + ", ".join(f"{key} {value:.2f}" for key, value in estimate.phenotype.items())
@@ -298,14 +300,14 @@ def run_synthetic(args, anny) -> None:
     from cha_core.drive.poser import AvatarPoser
     from cha_core.hps.fitting import keypoint_model_from_avatar
     from cha_core.hps.mediapipe_backend import HpsConfig, MediaPipeHps
-    from cha_core.hps.shape import ShapeConfig, ShapeEstimator, ShapeKeyframe
+    from cha_core.hps.shape import ShapeEstimator, ShapeKeyframe
     from cha_core.render import Renderer, orbit_camera
 
     renderer = Renderer()
     mean = make_body_avatar(None, "synthetic-mean", anny)
     hps = MediaPipeHps(HpsConfig(model=args.model, static_image_mode=True, segmentation=True),
                        keypoint_model_from_avatar(mean)[0])
-    estimator = ShapeEstimator(anny, ShapeConfig())
+    estimator = ShapeEstimator(anny, shape_config(args))
     rows = []
     for seed in tqdm(range(args.subjects), desc="synthetic subjects"):
         subject = make_subject(seed, anny=anny, config=SubjectConfig(dress_probability=0.0))
@@ -351,6 +353,10 @@ def run_synthetic(args, anny) -> None:
         print("s = shape-estimate seconds; 'best scale' removes the one size factor a monocular camera cannot observe")
 
 
+def shape_config(args) -> ShapeConfig:
+    return ShapeConfig(assumed_vertical_fov_deg=args.fov, coverage_sigma_px=args.coverage_sigma_px)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cha bench real", description=__doc__.splitlines()[0])
     parser.add_argument("--video", type=Path, default=DEFAULT_VIDEO, help="green-screen video file")
@@ -361,6 +367,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--subjects", type=int, default=8, help="synthetic subjects for the shape error (0: none)")
     parser.add_argument("--sheet-frames", type=int, default=8, help="frames in the contact sheet")
     parser.add_argument("--model", default="full", choices=("lite", "full", "heavy"), help="MediaPipe pose model")
+    parser.add_argument("--coverage-sigma-px", type=float, default=ShapeConfig.coverage_sigma_px,
+                        help="shape estimate: mask coverage tolerance, pixels (clothes widen the mask)")
     parser.add_argument("--skip-real", action="store_true", help="only the synthetic shape error")
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output directory")
     args = parser.parse_args(argv)
