@@ -110,7 +110,10 @@ class HpsNode(Node):
             refit_rms_mm=declare(self, "refit_rms_mm", 60.0,
                                  "a warm fit with a larger landmark residual (mm) is redone in full"),
             assumed_vertical_fov_deg=declare(self, "assumed_vertical_fov_deg", 50.0,
-                                             "vertical field of view assumed without camera_info, degrees"))
+                                             "vertical field of view assumed without camera_info, degrees"),
+            segmentation=declare(self, "segmentation", False, "also run MediaPipe's person segmentation"),
+            refine_silhouette=declare(self, "refine_silhouette", False,
+                                      "refine each frame's pose against the person mask (needs segmentation)"))
 
     def _init_mediapipe(self, config) -> None:
         from cha_core.hps.mediapipe_backend import MediaPipeHps

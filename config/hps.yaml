@@ -26,3 +26,7 @@
     keyframe_interval: 30
     refit_rms_mm: 60.0
     assumed_vertical_fov_deg: 50.0
+    # MediaPipe's person segmentation, and a per-frame pose refinement against that mask
+    # (keypoints + silhouette, cha_core.hps.refine; ~0.1-0.7 s per frame on 2 loaded cores).
+    segmentation: false
+    refine_silhouette: false

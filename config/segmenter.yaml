@@ -27,3 +27,6 @@
     keyframe_sets_kept: 4
     # torch intra-op threads (0 = torch's default, one per core); 1 because the graph's nodes share the cores.
     torch_threads: 1
+    # Vertical field of view (degrees) assumed for keyframes that come with neither a camera info K
+    # nor pinhole body parameters (a camera without CameraInfo; the same value as hps assumes).
+    assumed_vertical_fov_deg: 50.0
