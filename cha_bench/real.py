@@ -354,7 +354,8 @@ def run_synthetic(args, anny) -> None:
 
 
 def shape_config(args) -> ShapeConfig:
-    return ShapeConfig(assumed_vertical_fov_deg=args.fov, coverage_sigma_px=args.coverage_sigma_px)
+    return ShapeConfig(assumed_vertical_fov_deg=args.fov, coverage_sigma_px=args.coverage_sigma_px,
+                       scale_sigma=args.scale_sigma)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -369,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", default="full", choices=("lite", "full", "heavy"), help="MediaPipe pose model")
     parser.add_argument("--coverage-sigma-px", type=float, default=ShapeConfig.coverage_sigma_px,
                         help="shape estimate: mask coverage tolerance, pixels (clothes widen the mask)")
+    parser.add_argument("--scale-sigma", type=float, default=ShapeConfig.scale_sigma,
+                        help="shape estimate: log-size tolerance against MediaPipe's metric limb lengths")
     parser.add_argument("--skip-real", action="store_true", help="only the synthetic shape error")
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output directory")
     args = parser.parse_args(argv)

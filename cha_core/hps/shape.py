@@ -66,7 +66,9 @@ class ShapeConfig:
     silhouette_sigma_px: float = 3.0
     coverage_sigma_px: float = 6.0
     scale_sigma: float = 0.04
-    """Log-size tolerance against MediaPipe's metric limb lengths."""
+    """Log-size tolerance against MediaPipe's metric limb lengths. Measured on renders of anny
+    bodies 1.30-2.35 m tall: MediaPipe's summed world limb lengths stay at 3.35-3.57 m while the
+    true ones span 2.62-5.06 m, so this term is an average-size prior, not a measurement."""
     scale_prior_sigma: float = 0.03
     """Log-scale prior towards 1 (the phenotype's height explains the size first)."""
     max_log_scale: float = 0.15
