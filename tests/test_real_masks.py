@@ -56,3 +56,12 @@ def test_mask_iou_and_bad_input():
     labels = np.zeros((5, 5), bool)
     labels[0, 0] = labels[2:5, 2:5] = True
     assert np.count_nonzero(largest_component(labels)) == 9
+
+
+def test_a_top_and_bottom_of_one_colour_are_split_into_stacked_parts():
+    image, person, top, bottom = green_screen_person(2)
+    rng = np.random.default_rng(5)
+    same = np.array([30.0, 32.0, 45.0]) + rng.normal(0.0, 4.0, (np.count_nonzero(top | bottom), 3))
+    image[top | bottom] = same.clip(0, 255).astype(np.uint8)
+    found_top, found_bottom = garment_masks(image, person)
+    assert mask_iou(found_top, top) > 0.75 and mask_iou(found_bottom, bottom) > 0.75

@@ -10,7 +10,9 @@ stacked; one person height spans `row_weight` x 100 Lab units); the two clusters
 most pixels are the garments (skin, hair and shoes cover less of a clothed person), the one
 whose pixels lie higher in the image is the top, the other the bottom. Each garment mask is
 cleaned like the person mask, keeping every component of at least a fifth of the largest
-(two trouser legs apart), without hole filling.
+(two trouser legs apart), without hole filling. When the largest cluster spans more than
+max_single_span of the person's height (a top and a bottom of similar colour, seen from the
+side), it is split in two stacked clusters instead.
 """
 from __future__ import annotations
 
@@ -57,8 +59,18 @@ def chroma_key_mask(image: np.ndarray, hue_deg: tuple[float, float] = (70.0, 170
     return ndimage.binary_fill_holes(largest_component(person))
 
 
+def _kmeans(features: np.ndarray, clusters: int, seed: int) -> np.ndarray:
+    """(N,) cluster index of each (N, D) float32 feature row (OpenCV k-means++, 3 attempts)."""
+    import cv2
+
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.5)
+    cv2.setRNGSeed(seed)
+    _, assignment, _ = cv2.kmeans(np.ascontiguousarray(features), clusters, None, criteria, 3, cv2.KMEANS_PP_CENTERS)
+    return assignment.ravel()
+
+
 def garment_masks(image: np.ndarray, person: np.ndarray, clusters: int = 3, row_weight: float = 0.4,
-                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                  max_single_span: float = 0.75, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(top, bottom) (H, W) bool masks inside a person mask by colour clustering (module docstring)."""
     import cv2
 
@@ -73,11 +85,16 @@ def garment_masks(image: np.ndarray, person: np.ndarray, clusters: int = 3, row_
     height = max(float(np.ptp(rows)), 1.0)
     features = np.concatenate([lab * np.array([0.5, 1.0, 1.0], np.float32),
                                (100.0 * row_weight * rows / height).astype(np.float32)[:, None]], 1)
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.5)
-    cv2.setRNGSeed(seed)
-    _, assignment, _ = cv2.kmeans(features, clusters, None, criteria, 3, cv2.KMEANS_PP_CENTERS)
-    assignment = assignment.ravel()
+    assignment = _kmeans(features, clusters, seed)
     largest = np.argsort(np.bincount(assignment, minlength=clusters))[::-1][:2]
+    spanned = float(np.subtract(*np.percentile(rows[assignment == largest[0]], [98, 2]))) / height
+    if spanned > max_single_span:
+        # Top and bottom of similar colour fell into one cluster: split it into two stacked parts.
+        inside = assignment == largest[0]
+        stacked = features[inside] * np.array([1.0, 1.0, 1.0, 2.0], np.float32)
+        assignment = np.full(len(rows), -1)
+        assignment[inside] = _kmeans(stacked, 2, seed)
+        largest = np.array([0, 1])
     mean_rows = [rows[assignment == cluster].mean() for cluster in largest]
     masks = []
     for cluster in (largest[int(np.argmin(mean_rows))], largest[int(np.argmax(mean_rows))]):
