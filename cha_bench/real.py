@@ -233,7 +233,7 @@ def run_real(args, anny) -> int:
                   + ", ".join(f"{key} {value:.2f}" for key, value in estimate.phenotype.items())
                   + f", scale {estimate.scale:.3f}; silhouette inside {estimate.inside_px.mean():.1f} px, "
                     f"coverage {estimate.coverage_px.mean():.1f} px")
-            bodies["estimated shape"] = lambda: estimated_body(anny, estimate, "real-shape")
+            bodies["estimated shape"] = lambda estimate=estimate: estimated_body(anny, estimate, "real-shape")
         refine = name.endswith("+ refine")
         body_avatar = bodies[name.removesuffix(" + refine")]()
         keypoint_model, tpose_vertices = keypoint_model_from_avatar(body_avatar)
@@ -335,7 +335,7 @@ def run_synthetic(args, anny) -> None:
     for seed, subject, estimate, count in rows:
         true = subject.avatar.body.vertices.astype(np.float64)
         height = float(np.ptp(true[:, 1]))
-        error = lambda vertices: 1000.0 * float(np.linalg.norm(vertices - true, axis=1).mean())
+        error = lambda vertices, true=true: 1000.0 * float(np.linalg.norm(vertices - true, axis=1).mean())
         outfit = "+".join(subject.meta["outfit"])
         if estimate is None:
             print(f"{seed:>4} {outfit:<20} {height:>8.2f} {error(mean_vertices):>9.1f} {'no detection':>9}")

@@ -32,8 +32,8 @@ def rendered_person_frames(count: int) -> list[np.ndarray]:
 
 
 def write_camera_bag(path: Path, frames: list[np.ndarray], body_params: bool = False) -> None:
-    from cha_ros.conversions import array_to_image, body_params_to_msg
     from cha_core.body.smplx_layout import SmplxParams
+    from cha_ros.conversions import array_to_image, body_params_to_msg
 
     topics = {"/camera/image_raw": ("sensor_msgs/msg/Image", "default")}
     if body_params:

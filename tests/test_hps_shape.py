@@ -91,9 +91,8 @@ def test_shape_from_four_views_comes_close_to_the_true_body(anny, renderer):
 
 def test_silhouette_refinement_moves_a_wrong_arm_onto_the_mask(anny, renderer):
     from cha_core.body.body_avatar import make_body_avatar
-    from cha_core.hps.fitting import FIT_LANDMARKS, KeypointFitter, keypoint_model_from_avatar
+    from cha_core.hps.fitting import FIT_LANDMARKS, FitResult, KeypointFitter, keypoint_model_from_avatar
     from cha_core.hps.refine import SilhouetteRefiner
-    from cha_core.hps.fitting import FitResult
     from cha_core.metrics.masks import mask_iou
 
     avatar = make_body_avatar(None, "refine", anny)

@@ -232,7 +232,7 @@ class ShapeEstimator:
             translation = x[shape_count + 1 + 3 * index:shape_count + 4 + 3 * index]
             columns = np.r_[0:shape_count + 1, shape_count + 1 + 3 * index:shape_count + 4 + 3 * index]
 
-            def points_and_jacobian(base, jacobian):
+            def points_and_jacobian(base, jacobian, translation=translation):
                 local = base + jacobian @ delta
                 point_jacobian = np.concatenate([scale * jacobian, (scale * local)[:, :, None],
                                                  np.broadcast_to(np.eye(3), (len(local), 3, 3))], 2)
