@@ -16,6 +16,7 @@ from pathlib import Path
 from cha_msgs.msg import KeyframeSet, TriangleMesh
 from rclpy.node import Node
 
+from cha_core.hps.mediapipe_backend import DEFAULT_VERTICAL_FOV_DEG
 from cha_core.avatar import MeshData
 from cha_core.avatar.model import load_avatar
 from cha_core.avatar.body_avatar import make_body_avatar
@@ -57,6 +58,9 @@ class ReconstructorNode(Node):
         implicit = load_implicit(implicit_path)
         if implicit.config.fusion != fusion:
             raise ValueError(f"{implicit_path} was trained with {implicit.config.fusion} fusion, not {fusion}")
+        self.assumed_vertical_fov_deg = declare(
+            self, "assumed_vertical_fov_deg", DEFAULT_VERTICAL_FOV_DEG,
+            "vertical field of view (degrees) of keyframes without camera info or pinhole parameters (as hps assumes)")
         self.reconstructor = Reconstructor(load_normal_net(normal_path), implicit, extraction,
                                            padding=declare(self, "padding", 0.15,
                                                            "metres around the body box searched for clothing"))
@@ -73,7 +77,7 @@ class ReconstructorNode(Node):
         self.worker = LatestWorker("reconstructor", self.reconstruct, self.on_failure, settle_s, Renderer)
 
     def on_keyframes(self, msg: KeyframeSet) -> None:
-        inputs = keyframe_inputs_from_msg(msg)
+        inputs = keyframe_inputs_from_msg(msg, self.assumed_vertical_fov_deg)
         replaced = self.worker.submit((inputs, msg.header.stamp))
         self.get_logger().info(f"queued {len(inputs.images)} keyframes"
                                + (" (replacing a set still waiting)" if replaced else ""))
