@@ -9,7 +9,9 @@ import numpy as np
 
 from cha_core.avatar import Avatar, GarmentData, MeshData
 from cha_core.body.kinematics import Skeleton
+from cha_core.body.smplx_layout import SmplxParams
 from cha_core.drive.mesh_ops import VertexNormals
+from cha_core.drive.poser import AvatarPoser
 
 REPO = Path(__file__).resolve().parent.parent
 PYTHON = str(REPO / ".venv" / "bin" / "python")
@@ -109,3 +111,28 @@ def demo_keyframe_set(count: int = 3):
         msg.yaw.append(0.0)
         msg.reasons.append("test")
     return msg
+
+
+def walking_motion(avatar, frames: int) -> list[tuple[SmplxParams, list[np.ndarray]]]:
+    """`frames` frames: (params, garments) with a walking-like pose and garments that deviate from
+    their skinned pose by a smooth swing (up to 4 cm), 1.5 mm wrinkles and 20 vertices 6 cm astray."""
+    poser = AvatarPoser(avatar)
+    motion = []
+    for frame in range(frames):
+        rng = np.random.default_rng(7)  # the same wrinkles and stray vertices on every frame
+        phase = 0.2 * frame
+        body_pose = np.zeros((21, 3), np.float32)
+        body_pose[0, 0], body_pose[1, 0] = 0.5 * np.sin(phase), -0.5 * np.sin(phase)
+        body_pose[15, 2], body_pose[16, 2] = -0.9, 0.9
+        params = SmplxParams(global_orient=np.array([0.0, 0.3 * phase, 0.0], np.float32), body_pose=body_pose,
+                             transl=np.array([0.05 * frame, 0.0, 2.0], np.float32))
+        _, skinned = poser.pose(params)
+        garments = []
+        for garment, rest in zip(skinned, (g.mesh.vertices for g in avatar.garments)):
+            swing = 0.04 * np.sin(3.0 * rest[:, 1:2] + phase) * np.array([1.0, 0.3, 0.6])
+            noise = rng.normal(0.0, 1.5e-3, garment.shape)
+            jumps = np.zeros_like(garment)
+            jumps[rng.choice(len(garment), 20, replace=False)] = 0.06 * rng.normal(size=(20, 3))
+            garments.append((garment + swing + noise + jumps).astype(np.float32))
+        motion.append((params, garments))
+    return motion

@@ -8,9 +8,8 @@ import zlib
 import numpy as np
 import pytest
 
-from conftest import REPO
+from helpers import REPO, walking_motion
 from cha_core.avatar import load_avatar
-from cha_core.body.smplx_layout import SmplxParams
 from cha_core.drive.poser import AvatarPoser
 from cha_core.config import config_from_dict
 from cha_core.stream import StreamConfig, StreamDecoder, StreamEncoder, parse_header
@@ -24,34 +23,9 @@ def avatar():
     return load_avatar(REPO / "bags" / "demo_avatar.npz")
 
 
-def walking_motion(avatar, frames: int = FRAMES) -> list[tuple[SmplxParams, list[np.ndarray]]]:
-    """`frames` frames: (params, garments) with a walking-like pose and garments that deviate from
-    their skinned pose by a smooth swing (up to 4 cm), 1.5 mm wrinkles and 20 vertices 6 cm astray."""
-    poser = AvatarPoser(avatar)
-    motion = []
-    for frame in range(frames):
-        rng = np.random.default_rng(7)  # the same wrinkles and stray vertices on every frame
-        phase = 0.2 * frame
-        body_pose = np.zeros((21, 3), np.float32)
-        body_pose[0, 0], body_pose[1, 0] = 0.5 * np.sin(phase), -0.5 * np.sin(phase)
-        body_pose[15, 2], body_pose[16, 2] = -0.9, 0.9
-        params = SmplxParams(global_orient=np.array([0.0, 0.3 * phase, 0.0], np.float32), body_pose=body_pose,
-                             transl=np.array([0.05 * frame, 0.0, 2.0], np.float32))
-        _, skinned = poser.pose(params)
-        garments = []
-        for garment, rest in zip(skinned, (g.mesh.vertices for g in avatar.garments)):
-            swing = 0.04 * np.sin(3.0 * rest[:, 1:2] + phase) * np.array([1.0, 0.3, 0.6])
-            noise = rng.normal(0.0, 1.5e-3, garment.shape)
-            jumps = np.zeros_like(garment)
-            jumps[rng.choice(len(garment), 20, replace=False)] = 0.06 * rng.normal(size=(20, 3))
-            garments.append((garment + swing + noise + jumps).astype(np.float32))
-        motion.append((params, garments))
-    return motion
-
-
 @pytest.fixture(scope="module")
 def motion(avatar):
-    return walking_motion(avatar)
+    return walking_motion(avatar, FRAMES)
 
 
 def _errors(decoded, garments) -> np.ndarray:

@@ -10,7 +10,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import Marker
 
-from conftest import REPO, spin_until
+from helpers import REPO, spin_until, walking_motion
 from cha_core.avatar import load_avatar
 from cha_core.drive.poser import AvatarPoser
 from cha_core.stream import CODEC_NAME, StreamConfig, StreamEncoder
@@ -19,7 +19,6 @@ from cha_ros.conversions import (avatar_frame_to_msg, avatar_frame_vertices, ava
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY
 from cha_ros.stream_receiver import StreamReceiver
 from cha_ros.stream_sender import STREAM_QOS, StreamSender
-from test_stream_codec import walking_motion
 
 AvatarFrame = get_message("cha_msgs/AvatarFrame")
 AvatarStream = get_message("cha_msgs/AvatarStream")
