@@ -10,8 +10,23 @@ optimisation of cha_core.dynamics.global_opt) and `reference` (the implicit Clot
 cha_core.effects.PlannedStepper). For the network solvers the effects planner
 (cha_core.effects.plan_frame) decides per garment and frame: 'simulate' runs the network (and
 the global optimisation, with the planner's separation pairs and its iteration budget),
+
 'skin_and_project' / 'static_update' / 'skip' take the planner's cheap paths. Its reasons go
 into AnimatedFrame.effects.
+
+What the planner measures in the network solvers (`plan_measurements`, as PlannedStepper does
+for the reference solver): the drape deviation of a tight garment (how far its simulated step
+left the cheap path from the same state), taken when it is simulated without a measurement of
+the last `effects.revalidate_frames` frames, so a garment whose cheap path agrees is carried
+cheaply and simulated again every revalidate_frames + 1 frames; the posed gap of every layered
+pair apart in the canonical pose (their separation follows it); and, with a camera given to
+animate(), which garments are in view (the skinned garments, in the input frame). Every drop is
+counted against always simulating (GarmentAnimator.effect_savings): a garment on a cheap path
+saves its simulation cost (the network + global optimisation ms, shared among the simulated
+garments by vertex count, running mean of its simulated frames) minus the cheap path's ms; a
+simulated garment without a separation it has a layer pair for saves its mean cost with
+separation minus this frame's. Savings are estimates from measured frames; a drop before any
+measured frame of that kind is counted but saves nothing in the sum.
 
 Gravity: the network and the solver simulate with gravity along −y. Body parameters may come in
 another frame (the camera's optical frame has y down): `up` is the world's up direction in the
@@ -39,15 +54,18 @@ from cha_core.config import setting
 from cha_core.drive.poser import AvatarPoser
 from cha_core.dynamics.global_opt import GlobalOptConfig, GlobalOptimizer
 from cha_core.dynamics.inference import DEFAULT_CHECKPOINT, ClothDynamics
-from cha_core.effects.analysis import analyze_avatar, body_motion, max_vertex_speed
-from cha_core.effects.cheap import project_out_of_body
-from cha_core.effects.config import EffectsConfig
+from cha_core.effects.analysis import analyze_avatar, body_motion, layer_gaps, max_vertex_speed
+from cha_core.effects.cheap import cheap_path_deviation, project_out_of_body
+from cha_core.effects.config import EFFECTS, EffectsConfig
 from cha_core.effects.planner import FramePlan, plan_frame
 from cha_core.effects.stepper import PlannedStepper
 from cha_core.garments.geometry import SurfaceQuery
 from cha_core.physics.solver import SolverConfig
+from cha_core.render.camera import Camera
 
 SOLVERS = ("network", "network+global", "reference", "skinning")
+DROPPED_BY_MODE = {"skip": "offscreen_simulation", "skin_and_project": "cloth_dynamics", "static_update": "inertia"}
+COST_SMOOTHING = 0.25  # weight of the newest frame in a garment's running simulation cost
 
 
 def rotation_to_y_up(up) -> np.ndarray:
@@ -90,6 +108,9 @@ class AnimatorConfig:
     reference: SolverConfig = setting(factory=lambda: SolverConfig(max_iterations=20), ros=False,
                                       description="ClothSolver settings of the reference solver (its budget: "
                                                   "the planner's)")
+    plan_measurements: bool = setting(True, "network solvers: give the effects planner the drape deviation of "
+                                            "tight garments, the posed layer gaps and the camera (off: it sees "
+                                            "the motion only)")
     garment_threads: int = setting(2, "simulated garments the network steps at once, each on its own thread "
                                       "(ClothDynamics.garment_threads; 2 garments on 2 cores: 8k vertices in "
                                       "31 ms instead of 53)")
@@ -135,6 +156,15 @@ class AnimatedFrame:
     missed_frames: int = 0
     restarted: bool = False
     plan_changed: bool = False
+
+
+@dataclass
+class EffectSavings:
+    """One effect (cha_core.effects.EFFECTS) dropped by the planner, counted against always
+    simulating it: skipped garment-frames and the estimated ms that saved (module docstring)."""
+
+    skipped: int = 0
+    saved_ms: float = 0.0
 
 
 class _Timer:
@@ -204,8 +234,16 @@ class GarmentAnimator:
         self.avatar, self._poser, self._analysis = avatar, poser, analysis
         self._names = [garment.name for garment in avatar.garments]
         self._optimizer, self._stepper, self._states = optimizer, stepper, states
+        self._faces = {garment.name: garment.mesh.faces for garment in avatar.garments}
+        self._cost_ms: dict[tuple[str, bool], float] = {}
+        self._savings = {effect: EffectSavings() for effect in EFFECTS}
         self.reset()
         return True
+
+    @property
+    def effect_savings(self) -> dict[str, EffectSavings]:
+        """{effect: EffectSavings} since the current avatar was set (a copy)."""
+        return {effect: replace(savings) for effect, savings in self._savings.items()}
 
     def reset(self) -> None:
         """Forget the motion: the next frame restarts every garment from its skinned pose."""
@@ -213,6 +251,7 @@ class GarmentAnimator:
         self._history: dict[str, list[np.ndarray]] = {}
         self._skinned: dict[str, np.ndarray] = {}
         self._bodies: list[np.ndarray] = []
+        self._drape: dict[str, tuple[float, int]] = {}  # name: (cheap path deviation m, frames since measured)
         self._last_signature = None
 
     # --- frames -------------------------------------------------------------------------------
@@ -222,8 +261,10 @@ class GarmentAnimator:
     def _from_sim(self, points: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(np.asarray(points, np.float32) @ self._rotation)
 
-    def animate(self, params: SmplxParams, stamp_s: float) -> AnimatedFrame:
-        """Pose the body with `params` and advance the garments to capture time stamp_s (s)."""
+    def animate(self, params: SmplxParams, stamp_s: float, camera: Camera | None = None) -> AnimatedFrame:
+        """Pose the body with `params` and advance the garments to capture time stamp_s (s);
+        camera: the viewer's camera in the input frame (network solvers skip garments out of its
+        view), or None."""
         if self.avatar is None:
             raise RuntimeError("set_avatar() before animate()")
         if not np.isfinite(stamp_s):
@@ -256,7 +297,8 @@ class GarmentAnimator:
             if self.config.solver == "reference":
                 positions, plan = self._reference_step(body_sim, skinned)
             else:
-                positions, plan = self._network_step(body_sim, skinned, timer, effects)
+                positions, plan = self._network_step(body_sim, skinned, dict(zip(self._names, skinned_list)),
+                                                     camera, timer, effects)
             positions = self._guard(positions, body_sim, skinned, effects)
             effects += plan.effects_strings()
         self._stamp = stamp_s
@@ -272,6 +314,7 @@ class GarmentAnimator:
 
     def _restart(self, body_sim: np.ndarray, skinned: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         self._bodies = [body_sim]
+        self._drape = {}
         self._history = {name: [x.copy()] for name, x in skinned.items()}
         if self._stepper is not None:
             self._stepper.reset(body_sim, skinned)
@@ -311,34 +354,35 @@ class GarmentAnimator:
             self._push(name, result.positions[name])
         return {name: np.asarray(x, np.float32) for name, x in result.positions.items()}, result.plan
 
-    def _network_step(self, body_sim, skinned, timer, effects) -> tuple[dict[str, np.ndarray], FramePlan]:
+    def _network_step(self, body_sim, skinned, skinned_input, camera, timer, effects
+                      ) -> tuple[dict[str, np.ndarray], FramePlan]:
         config = self.config
-        motion = body_motion(self._bodies[-2:] + [body_sim], config.frame_time_s)
-        speeds = {name: max_vertex_speed(h[0], h[1], config.frame_time_s)
-                  for name, h in self._history.items() if len(h) > 1}
-        budget = max(1, config.global_opt.iterations)
-        plan = plan_frame(self._analysis, config.effects, motion, budget, config.reference.tolerance, speeds)
+        plan = self._plan(body_sim, skinned, skinned_input, camera)
         body_frame = self.dynamics.prepare_body(body_sim, self.avatar.body.faces)
         surface = None
-        positions = {}
+        positions, cheap_ms = {}, {}
+        carried = {name: self._history[name][0] + (skinned[name] - self._skinned[name]) for name in self._names}
         simulated = [name for name, garment_plan in plan.garments.items() if garment_plan.mode == "simulate"]
         timer.lap("dynamics")
+        started = time.perf_counter()
         predicted = dict(zip(simulated, self.dynamics.step_garments([self._states[name] for name in simulated],
                                                                     body_frame, [skinned[name] for name in simulated])))
+        simulate_ms = 1e3 * (time.perf_counter() - started)
         timer.lap("network")
         for name, garment_plan in plan.garments.items():
             if garment_plan.mode == "simulate":
                 continue
+            started = time.perf_counter()
             previous = self._history[name][0]
-            carried = previous + (skinned[name] - self._skinned[name])
             if garment_plan.mode == "skip":
-                x = carried
+                x = carried[name]
             else:
                 surface = surface or SurfaceQuery(body_sim, self.avatar.body.faces)
-                x = project_out_of_body(carried, body_sim, self.avatar.body.faces,
+                x = project_out_of_body(carried[name], body_sim, self.avatar.body.faces,
                                         config.effects.projection_margin_m, surface)[0].astype(np.float32)
             positions[name] = x
             self._history[name] = ([x, previous] if garment_plan.mode == "skin_and_project" else [x, x])
+            cheap_ms[name] = 1e3 * (time.perf_counter() - started)
         timer.lap("dynamics")
         if predicted and self._optimizer is not None:
             iterations = max(p.max_iterations for p in plan.garments.values() if p.mode == "simulate")
@@ -350,13 +394,74 @@ class GarmentAnimator:
             effects.append(f"global optimisation: {self._optimizer.config.iterations} Gauss–Newton iteration(s), "
                            f"energy {sum(result.energy_before.values()):.3g} -> {sum(result.energy_after.values()):.3g}")
             predicted = result.positions
+            simulate_ms += result.ms
             timer.lap("global_opt")
+        if config.plan_measurements:
+            self._measure_drape(predicted, carried, body_sim, surface)
         for name, x in predicted.items():
             self._push(name, x)
             positions[name] = x
         for name in self._names:
             self._set_network_state(name, body_sim)
+        self._count_savings(plan, simulate_ms, cheap_ms)
         return positions, plan
+
+    def _plan(self, body_sim, skinned, skinned_input, camera) -> FramePlan:
+        """plan_frame() of this frame, with the planner's measurements where plan_measurements is on."""
+        config = self.config
+        motion = body_motion(self._bodies[-2:] + [body_sim], config.frame_time_s)
+        speeds = {name: max_vertex_speed(h[0], h[1], config.frame_time_s)
+                  for name, h in self._history.items() if len(h) > 1}
+        budget = max(1, config.global_opt.iterations)
+        if not config.plan_measurements:
+            return plan_frame(self._analysis, config.effects, motion, budget, config.reference.tolerance, speeds)
+        self._drape = {name: (deviation, age + 1) for name, (deviation, age) in self._drape.items()}
+        drape = {name: deviation for name, (deviation, age) in self._drape.items()
+                 if age <= config.effects.revalidate_frames}
+        gaps = None
+        if any(not overlap.overlaps for overlap in self._analysis.overlaps):
+            gaps = layer_gaps(self._analysis, {name: h[0] for name, h in self._history.items()}, self._faces,
+                              SurfaceQuery(body_sim, self.avatar.body.faces), speeds,
+                              motion.max_speed if motion else float("inf"), config.frame_time_s)
+        return plan_frame(self._analysis, config.effects, motion, budget, config.reference.tolerance, speeds,
+                          skinned_input if camera is not None else None, camera, drape, gaps)
+
+    def _measure_drape(self, simulated: dict[str, np.ndarray], carried: dict[str, np.ndarray], body_sim,
+                       surface: SurfaceQuery | None) -> None:
+        """Deviation from the cheap path of the simulated tight garments without a valid measurement."""
+        effects = self.config.effects
+        for name, x in simulated.items():
+            fresh = name in self._drape and self._drape[name][1] <= effects.revalidate_frames
+            if fresh or self._analysis.fits[name].max_m >= effects.tight_fit_m:
+                continue
+            surface = surface or SurfaceQuery(body_sim, self.avatar.body.faces)
+            self._drape[name] = (cheap_path_deviation(x, carried[name], body_sim, self.avatar.body.faces,
+                                                      effects.projection_margin_m, surface), 0)
+
+    def _count_savings(self, plan: FramePlan, simulate_ms: float, cheap_ms: dict[str, float]) -> None:
+        """Add this frame's drops to effect_savings and the simulated garments' cost to their running means."""
+        layered: dict[str, set[str]] = {}
+        for overlap in self._analysis.overlaps:
+            layered.setdefault(overlap.outer, set()).add(overlap.inner)
+        vertices = sum(len(self._history[name][0]) for name, p in plan.garments.items() if p.mode == "simulate")
+        for name, garment_plan in plan.garments.items():
+            inner = layered.get(name, set())
+            if garment_plan.mode != "simulate":
+                full = self._cost_ms.get((name, bool(inner)), self._cost_ms.get((name, not inner)))
+                savings = self._savings[DROPPED_BY_MODE[garment_plan.mode]]
+                savings.skipped += 1
+                savings.saved_ms += 0.0 if full is None else full - cheap_ms[name]
+                continue
+            cost = simulate_ms * len(self._history[name][0]) / vertices
+            separated = bool(garment_plan.separation_from)
+            if inner - set(garment_plan.separation_from):
+                savings = self._savings["separation"]
+                savings.skipped += 1
+                with_separation = self._cost_ms.get((name, True))
+                savings.saved_ms += 0.0 if with_separation is None else with_separation - cost
+            key = (name, separated)
+            self._cost_ms[key] = cost if key not in self._cost_ms else (
+                (1.0 - COST_SMOOTHING) * self._cost_ms[key] + COST_SMOOTHING * cost)
 
     def _guard(self, positions: dict[str, np.ndarray], body_sim, skinned, effects) -> dict[str, np.ndarray]:
         """Restart garments whose result is non-finite or strays from the skinned pose."""
@@ -369,6 +474,7 @@ class GarmentAnimator:
                            f"{'non-finite result' if not finite else f'{deviation:.2f} m from the skinned pose'})")
             positions[name] = skinned[name].copy()
             self._history[name] = [skinned[name].copy()]
+            self._drape.pop(name, None)
             if name in self._states:
                 self._set_network_state(name, body_sim)
             if self._stepper is not None:

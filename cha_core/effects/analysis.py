@@ -106,6 +106,21 @@ def layer_gap(outer: str, outer_points: np.ndarray, inner: str, inner_points: np
     return LayerGap(outer, inner, closest, float(reach_m))
 
 
+def layer_gaps(analysis: AvatarAnalysis, positions: dict[str, np.ndarray], faces: dict[str, np.ndarray],
+               body: SurfaceQuery, speeds: dict[str, float], body_speed: float, dt: float
+               ) -> dict[tuple[str, str], LayerGap]:
+    """LayerGap of every layered pair apart in the canonical pose (the pairs the planner judges
+    by their posed gap) at the garments' positions {name: (V, 3)} (faces {name: (F, 3)}) against
+    the body `body`; the reach is 2 dt × the largest of the two garments' max vertex speeds
+    (speeds {name: m/s}; a missing one counts as body_speed) and the body's max speed (m/s)."""
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0, got {dt}")
+    return {(o.outer, o.inner): layer_gap(o.outer, positions[o.outer], o.inner, positions[o.inner], faces[o.inner],
+                                          body, 2.0 * dt * max(speeds.get(o.outer, body_speed),
+                                                               speeds.get(o.inner, body_speed), body_speed))
+            for o in analysis.overlaps if not o.overlaps}
+
+
 def analyze_garments(body_vertices: np.ndarray, body_faces: np.ndarray, garments: list[GarmentData],
                      config: EffectsConfig | None = None) -> AvatarAnalysis:
     """Fit of every garment and overlap of every layered pair, in the canonical pose.

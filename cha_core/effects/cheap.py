@@ -25,3 +25,12 @@ def project_out_of_body(points: np.ndarray, body_vertices: np.ndarray, body_face
     projected = points.copy()
     projected[close] = contact.point[close] + margin * contact.normal[close]
     return projected, int(close.sum())
+
+
+def cheap_path_deviation(simulated: np.ndarray, carried: np.ndarray, body_vertices: np.ndarray,
+                         body_faces: np.ndarray, margin: float, surface: SurfaceQuery | None = None) -> float:
+    """How far a simulated step left the cheap path from the same state: the largest vertex
+    distance (m) between `simulated` (V, 3) and `carried` (V, 3: the previous state moved by the
+    skinning delta) projected out of the body (project_out_of_body with `margin`)."""
+    cheap, _ = project_out_of_body(carried, body_vertices, body_faces, margin, surface)
+    return float(np.linalg.norm(np.asarray(simulated, np.float64) - cheap, axis=1).max())

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from cha_core.avatar.model import GarmentData
-from cha_core.effects.analysis import AvatarAnalysis, LayerGap, body_motion, layer_gap, max_vertex_speed
-from cha_core.effects.cheap import project_out_of_body
+from cha_core.effects.analysis import AvatarAnalysis, LayerGap, body_motion, layer_gaps, max_vertex_speed
+from cha_core.effects.cheap import cheap_path_deviation, project_out_of_body
 from cha_core.effects.config import EffectsConfig
 from cha_core.effects.planner import FramePlan, plan_frame
 from cha_core.garments.geometry import SurfaceQuery
@@ -137,10 +137,8 @@ class PlannedStepper:
         reach is 2 Δt × the largest of the two garments' and the body's max vertex speeds (m/s)."""
         body = SurfaceQuery(np.asarray(body_next, np.float64), self.body_faces)
         positions = {name: state.x_current.double().numpy() for name, state in self.states.items()}
-        return {(o.outer, o.inner): layer_gap(o.outer, positions[o.outer], o.inner, positions[o.inner],
-                                              self.garments[o.inner].mesh.faces, body,
-                                              2.0 * self.dt * max(speeds[o.outer], speeds[o.inner], body_speed))
-                for o in self.analysis.overlaps if not o.overlaps}
+        return layer_gaps(self.analysis, positions, {name: g.mesh.faces for name, g in self.garments.items()}, body,
+                          speeds, body_speed, self.dt)
 
     def drape_deviation(self, revalidate_frames: int) -> dict[str, float]:
         """{name: m} the measured deviation of each garment's last simulated step from the cheap
@@ -210,8 +208,8 @@ class PlannedStepper:
                        surface: SurfaceQuery) -> None:
         """Record how far a tight garment's simulated step lies from its cheap path (largest
         vertex distance, m): the planner's evidence for carrying it cheaply."""
-        cheap, _ = project_out_of_body(carried, body_next, self.body_faces, self.config.projection_margin_m, surface)
-        self._deviation[name] = float(np.linalg.norm(simulated - cheap, axis=1).max())
+        self._deviation[name] = cheap_path_deviation(simulated, carried, body_next, self.body_faces,
+                                                     self.config.projection_margin_m, surface)
         self._frames_since_measured[name] = 0
 
     def _collider(self, kinematic: tuple[str, ...], body_next: np.ndarray, positions: dict[str, np.ndarray]
