@@ -9,6 +9,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "cloth": ("cha_bench.cloth", "cloth stage: segmentation mIoU/mAcc per keyframe count; recovery and L x K edge collapse vs quadric"),
     "physics": ("cha_bench.physics.bench", "cloth solver sweep vs the reference and newton: eps_g, eps_c, ms/frame"),
     "effects": ("cha_bench.effects", "scene effects planner: time saved and error per effect"),
+    "live-effects": ("cha_bench.live_effects", "effects planner in the live network path: skips, ms, error vs always simulating"),
     "dynamics": ("cha_bench.dynamics.bench", "cloth dynamics network vs baselines: Table I/VI, generalisation, speed, Pareto"),
     "latency": ("cha_bench.latency", "graph latency at 30 Hz live input: per stage mean/p95, drops, serialization"),
     "recon": ("cha_bench.recon.bench", "canonical reconstruction: P2S/Chamfer/normal vs N frames, fusion, grid; s/subject"),

@@ -17,6 +17,7 @@ from sensor_msgs.msg import Image
 from cha_core.avatar import Avatar, GarmentData, MeshData
 from cha_core.body.kinematics import Skeleton
 from cha_core.body.smplx_layout import NUM_BODY_JOINTS, NUM_HAND_JOINTS, SMPLX_BODY_JOINTS, SmplxParams
+from cha_core.render.camera import Camera
 
 MAX_IMAGE_PIXELS = 4096 * 4096
 IMAGE_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
@@ -141,6 +142,21 @@ def body_params_to_msg(params: SmplxParams, stamp: Time | None = None, frame_id:
     if intrinsics is not None:
         msg.intrinsics = array.array("d", np.asarray(intrinsics, np.float64).reshape(9).tobytes())
     return msg
+
+
+def viewer_camera(params_msg, camera_info) -> Camera | None:
+    """The camera a pinhole cha_msgs/BodyParams was estimated in (its body is in that camera's
+    optical frame: identity pose, its intrinsics), sized by a sensor_msgs/CameraInfo; None for
+    other camera models or without a camera info of non-zero size."""
+    if params_msg.camera_model != params_msg.CAMERA_PINHOLE or camera_info is None:
+        return None
+    if camera_info.width == 0 or camera_info.height == 0:
+        return None
+    intrinsics = _array(params_msg.intrinsics, np.float64)
+    if intrinsics.size != 9 or not np.all(np.isfinite(intrinsics)):
+        raise ValueError(f"pinhole body params need 9 finite intrinsics, got {intrinsics.size} values")
+    return Camera(int(camera_info.width), int(camera_info.height), np.eye(3), np.zeros(3),
+                  intrinsics=intrinsics.reshape(3, 3))
 
 
 # --- meshes and avatars ------------------------------------------------------------
@@ -300,7 +316,6 @@ def keyframe_inputs_from_msg(msg) -> KeyframeInputs:
     allows on the projected body root, and its intrinsics shifted by the crop offset. The
     intrinsics come from the camera info (K) or, if that is empty, from a pinhole BodyParams.
     """
-    from cha_core.render import Camera
 
     count = len(msg.images)
     if count == 0:

@@ -1,14 +1,17 @@
 """dynamics node: animates the current avatar's body and garments with each frame's body parameters.
 
 Topics: sub `avatar` (cha_msgs/AvatarModel, LATCHED), sub `body_params` (cha_msgs/BodyParams,
-NEWEST_ONLY); pub `avatar_frame` (cha_msgs/AvatarFrame, NEWEST_ONLY: posed body + garments,
+NEWEST_ONLY), sub `camera/camera_info` (sensor_msgs/CameraInfo, NEWEST_ONLY: the image size of
+pinhole body parameters' camera, the viewer whose out-of-view garments the planner skips);
+pub `avatar_frame` (cha_msgs/AvatarFrame, NEWEST_ONLY: posed body + garments,
 per-stage ms, the effects planner's decisions) and pub `avatar_marker` (visualization_msgs/Marker
 TRIANGLE_LIST, decimated preview at `marker_rate_hz`).
 
 The algorithm is cha_core.dynamics.runtime.GarmentAnimator (solver `skinning`, `network`,
-`network+global` or `reference`); this node converts messages, reports on /diagnostics (WARN
-while a frame takes longer than the frame time: newest-only input then drops frames, which the
-animator bridges) and logs the planner's decisions whenever they change.
+`network+global` or `reference`); this node converts messages, reports on /diagnostics (per effect
+how often the planner dropped it and the ms that saved; WARN while a frame takes longer than the
+frame time: newest-only input then drops frames, which the animator bridges) and logs the
+planner's decisions whenever they change.
 """
 from __future__ import annotations
 
@@ -18,10 +21,12 @@ from dataclasses import replace
 from pathlib import Path
 
 from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo
 from visualization_msgs.msg import Marker
 
 from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator
-from cha_ros.conversions import avatar_frame_to_msg, avatar_from_msg, body_params_from_msg, get_message, stamp_to_ns
+from cha_ros.conversions import (avatar_frame_to_msg, avatar_from_msg, body_params_from_msg, get_message,
+                                 stamp_to_ns, viewer_camera)
 from cha_ros.marker import AvatarMarkerBuilder
 from cha_ros.node_tools import (LATCHED, NEWEST_ONLY, REPO, Diagnostics, declare, declare_config, declare_torch_threads,
                                guarded, repo_path, run_node)
@@ -57,6 +62,7 @@ class DynamicsNode(Node):
         self.missed_frames = 0
         self.restarts = 0
         self.pending_marker = None
+        self.camera_info: CameraInfo | None = None
         self.last_no_avatar_warning = -float("inf")
         self.last_behind_warning = -float("inf")
         self.frame_publisher = self.create_publisher(get_message("cha_msgs/AvatarFrame"), "avatar_frame",
@@ -65,6 +71,8 @@ class DynamicsNode(Node):
                                  guarded(self.diagnostics, "avatar", self.on_avatar), LATCHED)
         self.create_subscription(get_message("cha_msgs/BodyParams"), "body_params",
                                  guarded(self.diagnostics, "body_params", self.on_body_params), NEWEST_ONLY)
+        self.create_subscription(CameraInfo, "camera/camera_info",
+                                 guarded(self.diagnostics, "camera_info", self.on_camera_info), NEWEST_ONLY)
         if self.marker_rate_hz > 0:
             self.marker_publisher = self.create_publisher(Marker, "avatar_marker", NEWEST_ONLY)
             self.create_timer(1.0 / self.marker_rate_hz, self.publish_marker)
@@ -90,6 +98,11 @@ class DynamicsNode(Node):
             f"{self.marker_builder.triangle_count} triangles, ready in {time.perf_counter() - started:.2f} s")
         self.diagnostics.ok("avatar received", avatar_id=avatar.avatar_id, avatar_version=avatar.version)
 
+    def on_camera_info(self, msg: CameraInfo) -> None:
+        if msg.width == 0 or msg.height == 0:
+            raise ValueError(f"camera info has zero size {msg.width}x{msg.height}")
+        self.camera_info = msg
+
     def on_body_params(self, msg) -> None:
         started = time.perf_counter()
         frame_index = self.received_frames
@@ -102,7 +115,8 @@ class DynamicsNode(Node):
                                       f"(waiting for `avatar`)")
             return
         params = body_params_from_msg(msg)
-        frame = self.animator.animate(params, stamp_to_ns(msg.header.stamp) * 1e-9)
+        frame = self.animator.animate(params, stamp_to_ns(msg.header.stamp) * 1e-9,
+                                      viewer_camera(msg, self.camera_info))
         if frame.plan_changed or frame.restarted:
             self.get_logger().info(f"frame {frame_index} effects:\n  " + "\n  ".join(frame.effects))
         frame_id = msg.header.frame_id or self.default_frame_id
@@ -122,6 +136,9 @@ class DynamicsNode(Node):
         frame_ms = 1e3 * self.animator.config.frame_time_s
         values = dict(frames=self.published_frames, last_ms=f"{elapsed_ms:.2f}", solver=self.animator.config.solver,
                       missed_frames=self.missed_frames, restarts=self.restarts)
+        for effect, savings in self.animator.effect_savings.items():
+            values[f"skipped_{effect}"] = savings.skipped
+            values[f"saved_ms_{effect}"] = f"{savings.saved_ms:.1f}"
         if elapsed_ms <= frame_ms:
             self.diagnostics.ok("streaming", **values)
             return

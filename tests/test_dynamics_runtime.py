@@ -2,6 +2,8 @@
 after dropped frames, restarts, a new avatar resetting the state, bad inputs."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -37,7 +39,7 @@ def tiny_dynamics() -> ClothDynamics:
                                     FeatureConfig())
 
 
-def walk(index: int) -> SmplxParams:
+def walk(index: float) -> SmplxParams:
     """A body turning and walking forward (y up), 1 cm and 0.03 rad per frame."""
     params = SmplxParams(transl=np.array([0.0, 0.0, 0.01 * index], np.float32))
     params.global_orient[:] = (0.0, 0.03 * index, 0.0)
@@ -243,3 +245,96 @@ def test_the_network_sees_an_upright_body_whatever_the_input_frame(avatar):
             # the two frames' float32 rounding (measured: at most 6 of 4.3k vertices over 1 mm, the
             # farthest 5.4 mm); gravity along the wrong axis would move every vertex by ~9 cm in 4 frames
             assert np.percentile(difference, 99) < 1e-3 and difference.max() < 1e-2
+
+
+def garment_line(frame, name: str) -> str:
+    return next(line for line in frame.effects if line.startswith(f"{name}: "))
+
+
+def mode(frame, name: str) -> str:
+    return garment_line(frame, name).split()[1]
+
+
+@pytest.mark.slow
+def test_a_tight_garment_is_carried_cheaply_once_its_drape_measurement_agrees(avatar, skinned):
+    """The pants (21.1 mm max ease) count as tight under 25 mm: simulated once to measure how far
+    the network's step lands from the cheap path, then carried by skin + projection for
+    revalidate_frames frames while that measurement agrees, then measured again."""
+    agreeing = EffectsConfig(tight_fit_m=0.025, drape_tolerance_m=0.1, revalidate_frames=2)
+    animator_ = animator(avatar, "network", effects=agreeing)
+    frames = run(animator_, range(6))
+    assert [mode(f, "pants") for f in frames[1:]] == ["simulate", "skin_and_project", "skin_and_project",
+                                                      "simulate", "skin_and_project"]
+    assert all(mode(f, "tshirt") == "simulate" for f in frames[1:])  # 28.8 mm: loose
+    deviation_mm = float(garment_line(frames[2], "pants").split("left the cheap path by ")[1].split()[0])
+    assert 1.0 < deviation_mm < 100.0  # the untrained network lags: it is not the cheap path, but within 10 cm
+    body = skinned[3][0]
+    assert inside_fraction(body, avatar.body.faces, frames[3].garments[0]) == 0.0
+    assert all(np.all(np.isfinite(g)) for f in frames for g in f.garments)
+    savings = animator_.effect_savings
+    assert savings["cloth_dynamics"].skipped == 3 and np.isfinite(savings["cloth_dynamics"].saved_ms)
+    assert all(savings[effect].skipped == 0 for effect in ("separation", "inertia", "offscreen_simulation"))
+    # A disagreeing measurement keeps the simulation; it is renewed only every revalidate_frames + 1 frames.
+    strict = run(animator(avatar, "network", effects=replace(agreeing, drape_tolerance_m=1e-4)), range(5))
+    assert all(mode(f, "pants") == "simulate" for f in strict[1:])
+    fresh = ["left the cheap path by" in garment_line(f, "pants") for f in strict[1:]]
+    assert fresh == [False, True, True, False]
+    # Without the planner's measurements the tight garment is never trusted to the cheap path.
+    blind = run(animator(avatar, "network", effects=agreeing, plan_measurements=False), range(3))
+    assert all(mode(f, "pants") == "simulate" for f in blind[1:])
+
+
+def test_a_garment_out_of_the_camera_view_is_skipped(avatar, skinned):
+    """A viewer camera on the head and shoulders (512², 40°, 0.6 m away) sees the T-shirt but not the pants."""
+    from cha_core.render import orbit_camera
+
+    body = skinned[0][0]
+    camera = orbit_camera(np.array([body[:, 0].mean(), body[:, 1].max() - 0.1, body[:, 2].mean()]), yaw=0.0,
+                          distance=0.6)
+    animator_ = animator(avatar, "network")
+    frames = [animator_.animate(walk(index), index * FRAME, camera) for index in range(4)]
+    assert all(mode(f, "pants") == "skip" and mode(f, "tshirt") == "simulate" for f in frames[1:])
+    assert "outside the view" in garment_line(frames[-1], "pants")
+    assert "% of vertices in view" in garment_line(frames[-1], "tshirt")
+    # Skipped: carried by the skinning delta from where it was (here the skinned start), unsimulated.
+    for index in (1, 2, 3):
+        assert np.allclose(frames[index].garments[0], skinned[index][1][0], atol=1e-5)
+    assert np.all(np.isfinite(frames[-1].garments[1]))
+    assert animator_.effect_savings["offscreen_simulation"].skipped == 3
+
+
+def coat_avatar(avatar, offset_m: float):
+    """The demo avatar with its T-shirt replaced by a coat: the T-shirt grown offset_m along its
+    vertex normals, layered over the pants (and apart from them by more than offset_m)."""
+    from cha_core.garments.geometry import vertex_normals
+
+    tshirt = avatar.garments[1]
+    grown = tshirt.mesh.vertices + offset_m * vertex_normals(tshirt.mesh.vertices, tshirt.mesh.faces)
+    coat = replace(tshirt, name="coat", mesh=replace(tshirt.mesh, vertices=grown.astype(np.float32)))
+    return replace(avatar, version=avatar.version + 1, garments=[avatar.garments[0], coat])
+
+
+@pytest.mark.slow
+def test_layered_garments_far_apart_drop_separation(avatar, skinned):
+    """A coat 15 cm out over the pants: no canonical overlap (3 cm), so its separation follows the
+    posed gap; apart by more than 3 cm + the frame's reach it is dropped, counted as skipped. A coat
+    8 cm out comes within 3 cm + reach when posed on the faster walk and keeps it."""
+    animator_ = animator(coat_avatar(avatar, 0.15), "network")
+    frames = [animator_.animate(walk(0.2 * index), index * FRAME) for index in range(4)]  # a slow walk: 5 cm reach
+    dropped = []
+    for frame in frames[1:]:
+        line = garment_line(frame, "coat")
+        closest_mm, reach_mm = (float(line.split(word)[1].split()[0]) for word in ("posed: closest ", "+ "))
+        assert mode(frame, "coat") == "simulate" and reach_mm > 0.0
+        # the reach includes the garments' own speeds: the untrained network's first steps make it jump
+        dropped.append("separation from" not in line.split("|")[0])
+        assert dropped[-1] == (closest_mm >= 30.0 + reach_mm)
+        assert all(np.all(np.isfinite(g)) for g in frame.garments)
+    assert dropped[0] and animator_.effect_savings["separation"].skipped == sum(dropped)
+    close = run(animator(coat_avatar(avatar, 0.08), "network+global"), range(3))
+    assert all("separation from pants" in garment_line(f, "coat").split("|")[0] for f in close[1:])
+    assert "close when posed" in garment_line(close[-1], "coat")
+    assert all(np.all(np.isfinite(g)) for g in close[-1].garments)
+    # Blind to the posed gap, the planner judges the pair by the canonical pose alone.
+    blind = run(animator(coat_avatar(avatar, 0.08), "network", plan_measurements=False), range(2))
+    assert "posed state not measured" in garment_line(blind[-1], "coat")

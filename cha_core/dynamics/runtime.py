@@ -21,12 +21,14 @@ the last `effects.revalidate_frames` frames, so a garment whose cheap path agree
 cheaply and simulated again every revalidate_frames + 1 frames; the posed gap of every layered
 pair apart in the canonical pose (their separation follows it); and, with a camera given to
 animate(), which garments are in view (the skinned garments, in the input frame). Every drop is
-counted against always simulating (GarmentAnimator.effect_savings): a garment on a cheap path
-saves its simulation cost (the network + global optimisation ms, shared among the simulated
-garments by vertex count, running mean of its simulated frames) minus the cheap path's ms; a
-simulated garment without a separation it has a layer pair for saves its mean cost with
-separation minus this frame's. Savings are estimates from measured frames; a drop before any
-measured frame of that kind is counted but saves nothing in the sum.
+counted against always simulating (GarmentAnimator.effect_savings), from the measured cost per
+vertex of simulating (the network + global optimisation ms of a frame over its simulated
+vertices; the median of the last COST_FRAMES simulated garment-frames, with separation and
+without, so that the first step's graph building does not count): a garment on a cheap path
+saves its vertices × that cost minus the cheap path's ms; a simulated garment without a
+separation it has a layer pair for saves its vertices × the cost with separation minus this
+frame's. Savings are estimates; a drop before any simulated frame of that kind is counted
+but saves nothing in the sum.
 
 Gravity: the network and the solver simulate with gravity along −y. Body parameters may come in
 another frame (the camera's optical frame has y down): `up` is the world's up direction in the
@@ -43,6 +45,7 @@ restarted the same way and says so in the effects.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -65,7 +68,7 @@ from cha_core.render.camera import Camera
 
 SOLVERS = ("network", "network+global", "reference", "skinning")
 DROPPED_BY_MODE = {"skip": "offscreen_simulation", "skin_and_project": "cloth_dynamics", "static_update": "inertia"}
-COST_SMOOTHING = 0.25  # weight of the newest frame in a garment's running simulation cost
+COST_FRAMES = 8  # the simulation cost per vertex is the median of the last this many simulated garment-frames
 
 
 def rotation_to_y_up(up) -> np.ndarray:
@@ -235,7 +238,7 @@ class GarmentAnimator:
         self._names = [garment.name for garment in avatar.garments]
         self._optimizer, self._stepper, self._states = optimizer, stepper, states
         self._faces = {garment.name: garment.mesh.faces for garment in avatar.garments}
-        self._cost_ms: dict[tuple[str, bool], float] = {}
+        self._ms_per_vertex = {separated: deque(maxlen=COST_FRAMES) for separated in (False, True)}
         self._savings = {effect: EffectSavings() for effect in EFFECTS}
         self.reset()
         return True
@@ -439,29 +442,33 @@ class GarmentAnimator:
                                                       effects.projection_margin_m, surface), 0)
 
     def _count_savings(self, plan: FramePlan, simulate_ms: float, cheap_ms: dict[str, float]) -> None:
-        """Add this frame's drops to effect_savings and the simulated garments' cost to their running means."""
+        """Add this frame's drops to effect_savings and its cost per simulated vertex to the recent costs."""
         layered: dict[str, set[str]] = {}
         for overlap in self._analysis.overlaps:
             layered.setdefault(overlap.outer, set()).add(overlap.inner)
-        vertices = sum(len(self._history[name][0]) for name, p in plan.garments.items() if p.mode == "simulate")
+        simulated = [name for name, p in plan.garments.items() if p.mode == "simulate"]
+        per_vertex = simulate_ms / max(1, sum(len(self._history[name][0]) for name in simulated))
         for name, garment_plan in plan.garments.items():
+            vertices = len(self._history[name][0])
             inner = layered.get(name, set())
             if garment_plan.mode != "simulate":
-                full = self._cost_ms.get((name, bool(inner)), self._cost_ms.get((name, not inner)))
+                full = self._cost_per_vertex(bool(inner))
+                full = self._cost_per_vertex(not inner) if full is None else full
                 savings = self._savings[DROPPED_BY_MODE[garment_plan.mode]]
                 savings.skipped += 1
-                savings.saved_ms += 0.0 if full is None else full - cheap_ms[name]
-                continue
-            cost = simulate_ms * len(self._history[name][0]) / vertices
-            separated = bool(garment_plan.separation_from)
-            if inner - set(garment_plan.separation_from):
+                savings.saved_ms += 0.0 if full is None else full * vertices - cheap_ms[name]
+            elif inner - set(garment_plan.separation_from):
+                with_separation = self._cost_per_vertex(True)
                 savings = self._savings["separation"]
                 savings.skipped += 1
-                with_separation = self._cost_ms.get((name, True))
-                savings.saved_ms += 0.0 if with_separation is None else with_separation - cost
-            key = (name, separated)
-            self._cost_ms[key] = cost if key not in self._cost_ms else (
-                (1.0 - COST_SMOOTHING) * self._cost_ms[key] + COST_SMOOTHING * cost)
+                savings.saved_ms += 0.0 if with_separation is None else (with_separation - per_vertex) * vertices
+        for name in simulated:
+            self._ms_per_vertex[bool(plan.garments[name].separation_from)].append(per_vertex)
+
+    def _cost_per_vertex(self, separated: bool) -> float | None:
+        """Median ms per simulated vertex of the recent garment-frames with / without separation (None: none)."""
+        recent = self._ms_per_vertex[separated]
+        return float(np.median(recent)) if recent else None
 
     def _guard(self, positions: dict[str, np.ndarray], body_sim, skinned, effects) -> dict[str, np.ndarray]:
         """Restart garments whose result is non-finite or strays from the skinned pose."""
