@@ -110,3 +110,22 @@ def test_avatar_file_round_trip(tmp_path):
     back = load_avatar(save_avatar(avatar, tmp_path / "a.npz"))
     np.testing.assert_allclose(back.garments[0].mesh.vertices, avatar.garments[0].mesh.vertices)
     assert back.shape_names == ["height"] and back.skeleton.names == ["root", "arm"]
+
+
+def test_viewer_camera_of_pinhole_body_params_sized_by_the_camera_info():
+    from cha_msgs.msg import BodyParams
+    from sensor_msgs.msg import CameraInfo
+
+
+    intrinsics = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    pinhole = conversions.body_params_to_msg(SmplxParams(), camera_model=BodyParams.CAMERA_PINHOLE, intrinsics=intrinsics)
+    info = CameraInfo(width=640, height=480)
+    camera = conversions.viewer_camera(pinhole, info)
+    assert (camera.width, camera.height) == (640, 480) and np.allclose(camera.intrinsics, intrinsics)
+    pixels, depth = camera.project(np.array([[0.0, 0.0, 2.0], [1.0, -0.5, 2.0]]))  # optical frame: identity pose
+    assert np.allclose(pixels, [[320.0, 240.0], [570.0, 115.0]]) and np.allclose(depth, 2.0)
+    assert conversions.viewer_camera(pinhole, None) is None and conversions.viewer_camera(pinhole, CameraInfo()) is None
+    assert conversions.viewer_camera(conversions.body_params_to_msg(SmplxParams()), info) is None  # no camera model: a world frame
+    pinhole.intrinsics = array.array("d", [500.0, 0.0, 320.0])
+    with pytest.raises(ValueError, match="9 finite intrinsics"):
+        conversions.viewer_camera(pinhole, info)
