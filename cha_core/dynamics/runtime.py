@@ -10,7 +10,6 @@ optimisation of cha_core.dynamics.global_opt) and `reference` (the implicit Clot
 cha_core.effects.PlannedStepper). For the network solvers the effects planner
 (cha_core.effects.plan_frame) decides per garment and frame: 'simulate' runs the network (and
 the global optimisation, with the planner's separation pairs and its iteration budget),
-
 'skin_and_project' / 'static_update' / 'skip' take the planner's cheap paths. Its reasons go
 into AnimatedFrame.effects.
 
