@@ -103,9 +103,9 @@ def test_camera_only_bag_gets_body_parameters_from_mediapipe(tmp_path, ros_env):
         {"name": "bag_player", "module": "cha_ros.bag_player", "when": "bag", "exit_ends_graph": True,
          "params": {"bag": "${bag}", "start_delay_s": 0.5, "rate": 0.5,
                     "wait_for_subscribers": ["/camera/image_raw", "/body_params"], "wait_timeout_s": 60.0}},
-        {"name": "hps", "module": "cha_ros.hps_node", "when": "recorded_body", "params_files": ["hps.yaml"],
+        {"name": "hps", "module": "cha_ros.hps_node", "when": "recorded_body",
          "params": {"backend": "replay"}},
-        {"name": "hps", "module": "cha_ros.hps_node", "when": "estimated_body", "params_files": ["hps.yaml"],
+        {"name": "hps", "module": "cha_ros.hps_node", "when": "estimated_body",
          "params": {"backend": "mediapipe"}},
         {"name": "recorder", "module": "cha_ros.recorder",
          "params": {"output": str(recorded), "topics": ["/body_params"]}}]}
