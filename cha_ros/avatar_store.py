@@ -6,10 +6,16 @@ sub `avatar` (LATCHED) when `save_dir` is set or `edits` is on (the avatar to ed
 sub `avatar_edit` (std_msgs/String) when `edits` is on: one JSON (or YAML) edit command, e.g.
 {"op": "material", "garment": "tshirt", "preset": "denim"},
 {"op": "resize", "garment": "pants", "looser_m": 0.01, "longer_m": 0.05} or
-{"op": "swap", "garment": "dress", "from": "/path/other_avatar.npz"}
+{"op": "swap", "garment": "dress", "from": "other_avatar_v1.npz"}
 (cha_core.cloth.editing.apply_edit). The edited avatar (version + 1) is published latched on
 `avatar` (and saved, with `save_dir`); a bad command is logged, reported on /diagnostics and
-ignored.
+ignored. A command is a flat mapping of strings and numbers of at most MAX_EDIT_CHARS
+characters, without YAML aliases (no YAML bombs).
+
+Avatar files lie in the store directory `store_dir` (`load` and `save_dir` must lie in it when
+it is set; by default it is `save_dir`, else the folder of `load`): a swap's `from` is a file
+name (or path) relative to it, and one that leaves it (`..`, an absolute path elsewhere, a
+symlink out) is refused. Saved file names keep only [A-Za-z0-9_.-] of the avatar id.
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ from cha_core.avatar import Avatar, load_avatar, save_avatar
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message
 from cha_ros.node_tools import LATCHED, Diagnostics, declare, guarded, run_node
 
+MAX_EDIT_CHARS = 10_000
 AVATAR_FILE_ERRORS = (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError)
 """What a missing, truncated or foreign .npz file raises from load_avatar."""
 
@@ -45,15 +52,45 @@ def avatar_file_name(avatar_id: str, version: int) -> str:
     return f"{safe_id}_v{version}.npz"
 
 
+class EditCommandLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses aliases: an edit command never needs them, and a YAML bomb
+    (billion laughs) is made of them."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in an edit command",
+                                              self.peek_event().start_mark)
+        return super().compose_node(parent, index)
+
+
 def parse_edit_command(text: str) -> dict:
-    """The edit command in a JSON/YAML string as a dict; ValueError when it is not a mapping."""
+    """The edit command in a JSON/YAML string as a dict of strings and numbers; ValueError when it
+    is longer than MAX_EDIT_CHARS, not JSON/YAML, not a flat mapping, or uses aliases."""
+    if len(text) > MAX_EDIT_CHARS:
+        raise ValueError(f"edit command has {len(text)} characters, more than {MAX_EDIT_CHARS}")
     try:
-        command = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        raise ValueError(f"edit command is not JSON/YAML: {error}") from error
+        command = yaml.load(text, Loader=EditCommandLoader)  # noqa: S506 - a SafeLoader without aliases
+    except (yaml.YAMLError, RecursionError) as error:
+        raise ValueError(f"edit command is not JSON/YAML: {str(error)[:200]}") from error
     if not isinstance(command, dict):
-        raise ValueError(f"edit command must be a mapping like {{\"op\": \"material\", ...}}, got {text!r}")
+        raise ValueError(f"edit command must be a mapping like {{\"op\": \"material\", ...}}, got {text[:80]!r}")
+    bad = [key for key, value in command.items()
+           if not isinstance(key, str) or not isinstance(value, (str, int, float, type(None)))]
+    if bad:
+        raise ValueError(f"edit command values must be strings or numbers; {len(bad)} entries are not "
+                         f"(keys {[str(key)[:40] for key in bad[:5]]})")
     return command
+
+
+def confined_path(store_dir: Path | None, path: str | Path) -> Path:
+    """`path` (relative to store_dir, or absolute), resolved; ValueError unless it lies inside store_dir."""
+    if store_dir is None:
+        raise ValueError(f"no store directory (set `store_dir`, `save_dir` or `load`) to read {str(path)[:200]!r} from")
+    root = store_dir.resolve()
+    resolved = (root / path).resolve()
+    if not resolved.is_relative_to(root):
+        raise ValueError(f"{str(path)[:200]!r} is outside the store directory {root}")
+    return resolved
 
 
 class AvatarStore(Node):
@@ -66,6 +103,14 @@ class AvatarStore(Node):
         self.edits = declare(self, "edits", True, "apply the edit commands on `avatar_edit` to the current "
                                                   "avatar and publish the result on `avatar`")
         self.frame_id = declare(self, "frame_id", "canonical", "frame_id of the published AvatarModel")
+        store_dir = declare(self, "store_dir", "", "folder the avatar files lie in: swap edits read from it, `load` "
+                                                   "and `save_dir` must lie in it ('' = save_dir, else the folder "
+                                                   "of load, unchecked)")
+        for path in (self.load_path, self.save_dir) if store_dir else ():
+            if path:
+                confined_path(Path(store_dir), Path(path).absolute())
+        store_dir = store_dir or self.save_dir or (str(Path(self.load_path).parent) if self.load_path else "")
+        self.store_dir = Path(store_dir) if store_dir else None
         self.diagnostics = Diagnostics(self)
         self.saved: dict[tuple[str, int], Path] = {}
         self.current: Avatar | None = None
@@ -108,7 +153,7 @@ class AvatarStore(Node):
         self.current = avatar
         if not self.save_dir or key in self.saved:
             return
-        path = Path(self.save_dir) / avatar_file_name(*key)
+        path = confined_path(self.store_dir, Path(self.save_dir).absolute() / avatar_file_name(*key))
         try:
             save_avatar(avatar, path)
         except OSError as error:
@@ -124,7 +169,8 @@ class AvatarStore(Node):
         command = parse_edit_command(msg.data)
         if self.current is None:
             raise ValueError("no avatar to edit yet (set `load`, or publish one on `avatar`)")
-        edited = apply_edit(self.current, command, load_source=read_avatar_file)
+        edited = apply_edit(self.current, command,
+                            load_source=lambda path: read_avatar_file(confined_path(self.store_dir, path)))
         self.publish_avatar(edited)
         self.edits_applied += 1
         self.get_logger().info(f"edit {command.get('op')} on {command.get('garment')!r}: published avatar "

@@ -11,6 +11,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "effects": ("cha_core.effects.bench", "scene effects planner: time saved and error per effect"),
     "dynamics": ("cha_core.dynamics.bench", "cloth dynamics network vs baselines: Table I/VI, generalisation, speed, Pareto"),
     "latency": ("cha_ros.bench_latency", "graph latency at 30 Hz live input: per stage mean/p95, drops, serialization"),
+    "fuzz": ("cha_bench.fuzz", "hostile messages to every node (own process): dropped, crashes, hangs, RSS"),
     "recon": ("cha_core.recon.bench", "canonical reconstruction: P2S/Chamfer/normal vs N frames, fusion, grid; s/subject"),
 }
 

@@ -1,6 +1,7 @@
 """avatar_store node in-process: load -> latched publish, save new versions, bad files."""
 from __future__ import annotations
 
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,7 +141,13 @@ def test_an_edit_command_publishes_the_edited_avatar_as_a_new_version(rclpy_cont
     ('{"op": "paint", "garment": "sleeve"}', "unknown edit op 'paint'"),
     ('{"op": "material", "garment": "hat", "preset": "silk"}', "no garment 'hat'"),
     ('{"op": "material", "garment": "sleeve", "density": 9}', "outside"),
-    ('{"op": "swap", "garment": "sleeve", "from": "/nonexistent.npz"}', "cannot load /nonexistent.npz"),
+    ('{"op": "swap", "garment": "sleeve", "from": "nonexistent.npz"}', "cannot load"),
+    ('{"op": "swap", "garment": "sleeve", "from": "/etc/passwd"}', "'/etc/passwd' is outside the store directory"),
+    ('{"op": "swap", "garment": "sleeve", "from": "../arm.npz"}', "'../arm.npz' is outside the store directory"),
+    ('{"op": ["lol", "lol"], "garment": "sleeve"}', "must be strings or numbers"),
+    ("a: &a [lol, lol]\nb: &b [*a, *a, *a]\nop: *b", "aliases (*name) are not allowed"),
+    ("[" * 5000 + "]" * 5000, "not JSON/YAML"),
+    ("x" * 10_001, "more than 10000"),
 ])
 def test_a_bad_edit_command_is_reported_and_ignored(rclpy_context, executor, tmp_path, command, reason):
     path = save_avatar(make_arm_avatar(), tmp_path / "arm.npz")
@@ -177,3 +184,21 @@ def test_the_dynamics_node_switches_to_the_edited_avatar(rclpy_context, executor
     _edit_publisher(probe, executor, store)('{"op": "resize", "garment": "pants", "looser_m": 0.01}')
     assert spin_until(executor, lambda: dynamics.avatar_key == ("demo_subject", 2), timeout=30.0)
     assert store.diagnostics.dropped == 0
+
+
+def test_store_dir_confines_load_and_save_dir(rclpy_context, tmp_path):
+    with pytest.raises(ValueError, match="is outside the store directory"):
+        AvatarStore(context=rclpy_context, parameter_overrides=[
+            Parameter("store_dir", value=str(tmp_path / "store")), Parameter("load", value=str(tmp_path / "arm.npz"))])
+
+
+def test_an_avatar_file_with_a_pickled_array_is_refused(tmp_path):
+    from cha_ros.avatar_store import read_avatar_file
+
+    whole = np.load(save_avatar(make_arm_avatar(), tmp_path / "arm.npz"))
+    arrays = {key: whole[key] for key in whole.files}
+    arrays["shape_values"] = np.array([{"payload": "would be unpickled"}], dtype=object)
+    np.savez(tmp_path / "pickled.npz", **arrays)
+    with pytest.raises(ValueError, match="allow_pickle=False"):
+        read_avatar_file(tmp_path / "pickled.npz")
+    assert read_avatar_file(Path(__file__).resolve().parent.parent / "bags/demo_avatar.npz").avatar_id

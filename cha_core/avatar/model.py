@@ -177,8 +177,9 @@ def save_avatar(avatar: Avatar, path: str | Path) -> Path:
 
 
 def load_avatar(path: str | Path) -> Avatar:
-    """Read an avatar file written by save_avatar; raise ValueError if it is malformed."""
-    with np.load(Path(path)) as data:
+    """Read an avatar file written by save_avatar (plain arrays and a JSON header, never pickles);
+    raise ValueError if it is malformed or holds an object (pickled) array."""
+    with np.load(Path(path), allow_pickle=False) as data:  # a pickled array could run code: refused
         header = json.loads(bytes(data["header"]).decode())
         if header.get("format_version") != FILE_FORMAT_VERSION:
             raise ValueError(f"{path}: avatar file format {header.get('format_version')} is not "
