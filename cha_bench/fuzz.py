@@ -64,10 +64,10 @@ def graph_targets() -> dict[str, dict]:
     targets: dict[str, dict] = {}
     for graph_name in GRAPHS:
         for node in yaml.safe_load((REPO / "config" / graph_name).read_text())["nodes"]:
-            if node["name"] not in NODE_TOPICS:
-                continue
             params = node.get("params") or {}
             label = f"hps ({params['backend']})" if node["name"] == "hps" else node["name"]
+            if label not in NODE_TOPICS:
+                continue
             merged = targets.setdefault(label, dict(node, when="always", params={}))
             merged["params"].update(params)
     return targets
@@ -124,9 +124,10 @@ class Fuzzer:
                 continue
             self.last_report = time.monotonic()
             values = {item.key: item.value for item in status.values}
-            self.dropped = max(self.dropped, int(values.get("dropped", 0)))
-            if status.level == status.ERROR and status.message.startswith("dropped"):
-                self.reasons[reason_class(status.message)] += 1
+            dropped = int(values.get("dropped", 0))
+            if dropped > self.dropped and status.message.startswith("dropped"):  # the report of a new drop
+                self.reasons[reason_class(status.message)] += dropped - self.dropped
+            self.dropped = max(self.dropped, dropped)
 
     def spin_until(self, condition, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -153,18 +154,18 @@ class Fuzzer:
         self.node.destroy_node()
 
 
-def drive(fuzzer: Fuzzer, node_name: str, count: int, seed: int, on_message=None) -> int:
+def drive(fuzzer: Fuzzer, label: str, count: int, seed: int, on_message=None) -> int:
     """Send `count` hostile messages (hypothesis, fixed seed) through fuzzer; returns how many went.
     on_message(index) runs after each one (liveness checks, progress)."""
-    from hypothesis import HealthCheck, Phase, given, settings
+    from hypothesis import HealthCheck, Phase, Verbosity, given, settings
     from hypothesis import seed as fixed_seed
 
     sent = [0]
 
     @fixed_seed(seed)
     @settings(max_examples=count, database=None, deadline=None, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck), verbosity=0)
-    @given(node_messages(node_name))
+              suppress_health_check=list(HealthCheck), verbosity=Verbosity.quiet)
+    @given(node_messages(label))
     def one(pair):
         if sent[0] >= count:
             return
@@ -194,13 +195,13 @@ def fuzz_node(label: str, entry: dict, count: int, seed: int, work_dir: Path, co
     spec = node_spec(entry, work_dir)
     log = work_dir / f"{label.replace(' ', '_')}.log"
     process = start_node(spec, env, log)
-    fuzzer = Fuzzer(context, name, NODE_TOPICS[name])
+    fuzzer = Fuzzer(context, name, NODE_TOPICS[label])
     started = time.monotonic()
     try:
         if not fuzzer.wait_ready(START_TIMEOUT_S, alive=lambda: process.poll() is None):
             raise RuntimeError(f"{label} did not come up within {START_TIMEOUT_S:.0f} s (log: {log})")
         report.rss_before_mb = rss_mb(process.pid)
-        progress = tqdm(total=count, desc=label, unit="msg", leave=False)
+        progress = tqdm(total=count, desc=label, unit="msg", leave=False, mininterval=5.0)
         hanging = [False]
 
         def check(index: int) -> None:
@@ -218,7 +219,7 @@ def fuzz_node(label: str, entry: dict, count: int, seed: int, work_dir: Path, co
                 report.hangs += 1
             hanging[0] = silent
 
-        report.sent = drive(fuzzer, name, count, seed, check)
+        report.sent = drive(fuzzer, label, count, seed, check)
         progress.close()
         fuzzer.last_report = None
         if not fuzzer.spin_until(lambda: fuzzer.last_report is not None, HANG_S) and process.poll() is None:

@@ -303,7 +303,8 @@ TOPIC_TYPES = {
 }
 
 NODE_TOPICS = {
-    "hps": ["camera/image_raw", "recorded/body_params", "camera/camera_info"],
+    "hps (replay)": ["camera/image_raw", "recorded/body_params"],
+    "hps (mediapipe)": ["camera/image_raw", "camera/camera_info"],
     "frame_selector": ["camera/image_raw", "camera/camera_info", "body_params"],
     "reconstructor": ["keyframes"],
     "segmenter": ["keyframes", "canonical_mesh"],
@@ -312,7 +313,8 @@ NODE_TOPICS = {
     "dynamics": ["avatar", "body_params"],
     "rerun_bridge": ["camera/image_raw", "keyframes", "labelled_mesh", "avatar", "avatar_frame"],
 }
-"""The topics each node of config/graph_demo.yaml and graph_saved_avatar.yaml deserializes."""
+"""The topics each node of config/graph_demo.yaml and graph_saved_avatar.yaml deserializes
+(hps once per backend)."""
 
 
 def topic_message(topic: str) -> st.SearchStrategy:
@@ -323,5 +325,5 @@ def topic_message(topic: str) -> st.SearchStrategy:
 
 
 def node_messages(node: str) -> st.SearchStrategy:
-    """(topic, message) pairs for every topic the node subscribes to."""
+    """(topic, message) pairs for every topic the node (a NODE_TOPICS label) subscribes to."""
     return st.one_of(*(topic_message(topic).map(lambda msg, topic=topic: (topic, msg)) for topic in NODE_TOPICS[node]))

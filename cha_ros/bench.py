@@ -12,6 +12,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "dynamics": ("cha_core.dynamics.bench", "cloth dynamics network vs baselines: Table I/VI, generalisation, speed, Pareto"),
     "latency": ("cha_ros.bench_latency", "graph latency at 30 Hz live input: per stage mean/p95, drops, serialization"),
     "fuzz": ("cha_bench.fuzz", "hostile messages to every node (own process): dropped, crashes, hangs, RSS"),
+    "faults": ("cha_bench.faults", "SIGKILL each node of the streaming graph: respawn, time to the stream again"),
+    "soak": ("cha_bench.soak", "live graph at 30 Hz for minutes: RSS per node, drop counters, drop rate (--minutes)"),
     "recon": ("cha_core.recon.bench", "canonical reconstruction: P2S/Chamfer/normal vs N frames, fusion, grid; s/subject"),
 }
 

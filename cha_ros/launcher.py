@@ -13,6 +13,10 @@ Graph YAML format:
         remaps: {in: /camera/image} # optional: -r from:=to
         required: true              # default true: a non-zero exit stops the graph (exit 1)
         exit_ends_graph: false      # true: exit 0 ends the graph (after grace_s) with exit 0
+        respawn: false              # true: restart the node whenever it exits (killed, crashed or
+                                    # done), as ros2 launch does; an exit_ends_graph node's exit 0
+                                    # still ends the graph. A respawning node never fails the graph.
+        respawn_delay_s: 0.0        # wait this long before each restart
         when: always                # always | bag (only with --bag) | camera (only without --bag)
 
 Parameter values may use ${bag}, ${camera_topic} and ${namespace}, replaced by the command
@@ -57,6 +61,8 @@ class ProcessSpec:
     argv: list[str]
     required: bool = True
     exit_ends_graph: bool = False
+    respawn: bool = False
+    respawn_delay_s: float = 0.0
 
 
 @dataclass
@@ -85,6 +91,9 @@ class ProcessGraph:
         self.grace_s = grace_s
         self.stop_grace_s = stop_grace_s
         self.processes: dict[str, subprocess.Popen] = {}
+        self.start_times: dict[str, list[float]] = {name: [] for name in names}
+        """time.monotonic() of every start of each process (respawns included)."""
+        self._started: list[subprocess.Popen] = []
         self._readers: list[threading.Thread] = []
         self._lock = threading.Lock()
         self._stop_requested = threading.Event()
@@ -98,9 +107,9 @@ class ProcessGraph:
         label = f"[{name}]".ljust(self._width + 2)
         return f"{COLOURS[index % len(COLOURS)]}{label}{RESET} " if self.colour else f"{label} "
 
-    def _pump(self, index: int, name: str, stream: IO[bytes]) -> None:
+    def _pump(self, index: int, name: str, stream: IO[bytes], log_mode: str) -> None:
         prefix = self._prefix(index, name)
-        log_file = open(self.log_dir / f"{name}.log", "w") if self.log_dir else None
+        log_file = open(self.log_dir / f"{name}.log", log_mode) if self.log_dir else None
         try:
             for raw_line in iter(stream.readline, b""):
                 line = raw_line.decode(errors="replace").rstrip("\n")
@@ -123,15 +132,23 @@ class ProcessGraph:
     def start(self) -> None:
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-        for index, spec in enumerate(self.specs):
-            process = subprocess.Popen(spec.argv, env=self.env, stdout=subprocess.PIPE,
-                                       stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       start_new_session=True)
-            self.processes[spec.name] = process
-            reader = threading.Thread(target=self._pump, args=(index, spec.name, process.stdout), daemon=True)
-            reader.start()
-            self._readers.append(reader)
-            self.say(f"started {spec.name} (pid {process.pid})")
+        for index in range(len(self.specs)):
+            self._start_one(index)
+
+    def _start_one(self, index: int) -> None:
+        spec = self.specs[index]
+        restart = bool(self.start_times[spec.name])
+        process = subprocess.Popen(spec.argv, env=self.env, stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                   start_new_session=True)
+        self.start_times[spec.name].append(time.monotonic())
+        self.processes[spec.name] = process
+        self._started.append(process)
+        reader = threading.Thread(target=self._pump, args=(index, spec.name, process.stdout, "a" if restart else "w"),
+                                  daemon=True)
+        reader.start()
+        self._readers.append(reader)
+        self.say(f"{'respawned' if restart else 'started'} {spec.name} (pid {process.pid})")
 
     def stop(self) -> list[str]:
         """SIGINT every live process group, wait up to stop_grace_s; SIGTERM the rest (a process
@@ -156,7 +173,7 @@ class ProcessGraph:
             _signal_group(live[name], signal.SIGKILL)
             live[name].wait()
         # Children of a node that outlived it (same process group) go too.
-        for process in self.processes.values():
+        for process in self._started:
             _signal_group(process, signal.SIGKILL)
         for reader in self._readers:
             reader.join(timeout=1.0)
@@ -167,6 +184,7 @@ class ProcessGraph:
         self.start()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         reported: set[str] = set()
+        respawn_at: dict[int, float] = {}
         ending_at = None
         result = None
         try:
@@ -175,9 +193,18 @@ class ProcessGraph:
                     result = RunResult(0, "stopped by signal")
                     break
                 now = time.monotonic()
-                for spec in self.specs:
+                for index, spec in enumerate(self.specs):
+                    if index in respawn_at:
+                        if now >= respawn_at[index] and ending_at is None:
+                            del respawn_at[index]
+                            self._start_one(index)
+                        continue
                     code = self.processes[spec.name].poll()
                     if code is None or spec.name in reported:
+                        continue
+                    if spec.respawn and not (code == 0 and spec.exit_ends_graph) and ending_at is None:
+                        self.say(f"{spec.name} exited with code {code}: respawn in {spec.respawn_delay_s:g} s")
+                        respawn_at[index] = now + spec.respawn_delay_s
                         continue
                     reported.add(spec.name)
                     self.say(f"{spec.name} exited with code {code}")
@@ -287,8 +314,12 @@ def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = 
             remaps[graph["camera_topic"]] = camera_topic
         for source, target in remaps.items():
             argv += ["-r", f"{source}:={target}"]
+        respawn_delay_s = float(node.get("respawn_delay_s", 0.0))
+        if not respawn_delay_s >= 0.0:
+            raise ValueError(f"node {node['name']}: respawn_delay_s must be >= 0, got {respawn_delay_s}")
         specs.append(ProcessSpec(node["name"], argv, required=bool(node.get("required", True)),
-                                 exit_ends_graph=bool(node.get("exit_ends_graph", False))))
+                                 exit_ends_graph=bool(node.get("exit_ends_graph", False)),
+                                 respawn=bool(node.get("respawn", False)), respawn_delay_s=respawn_delay_s))
     unknown = set(per_node) - {spec.name for spec in specs}
     if unknown:
         raise ValueError(f"--set names nodes not in the graph: {sorted(unknown)}")

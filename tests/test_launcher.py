@@ -102,6 +102,54 @@ def test_optional_failure_is_tolerated_and_exit_ends_graph():
     assert result.returncodes["optional"] == 5 and result.returncodes["player"] == 0
 
 
+def test_respawn_restarts_a_killed_node_after_its_delay_and_never_fails_the_graph(tmp_path):
+    import threading
+
+    pids = tmp_path / "pids"
+    code = f"import os, time; open({str(pids)!r}, 'a').write(f'{{os.getpid()}}\\n'); time.sleep(60)"
+    output = io.StringIO()
+    graph = ProcessGraph([python_process("worker", code, respawn=True, respawn_delay_s=0.5),
+                          python_process("crasher", "import sys; sys.exit(3)", respawn=True)],
+                         output=output, colour=False)
+    runner = threading.Thread(target=lambda: setattr(graph, "result", graph.run(timeout_s=60)))
+    runner.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not (pids.exists() and pids.read_text().count("\n") == 1) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        first_pid = int(pids.read_text())
+        os.killpg(first_pid, signal.SIGKILL)
+        killed_at = time.monotonic()
+        while pids.read_text().count("\n") < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        starts = graph.start_times["worker"]
+        assert len(starts) == 2 and starts[1] - killed_at >= 0.5 - 0.06
+        assert int(pids.read_text().split()[1]) == graph.processes["worker"].pid != first_pid
+        assert len(graph.start_times["crasher"]) >= 2  # a crash loop restarts too, and fails nothing
+    finally:
+        graph.request_stop()
+        runner.join(timeout=30)
+    assert graph.result.exit_code == 0 and graph.result.reason == "stopped by signal"
+    assert "worker exited with code -9: respawn in 0.5 s" in output.getvalue()
+    assert "respawned worker" in output.getvalue()
+
+
+def test_a_respawning_node_that_ends_the_graph_still_ends_it():
+    graph = ProcessGraph([python_process("sleeper", SLEEPER),
+                          python_process("player", "import time; time.sleep(0.3)", exit_ends_graph=True,
+                                         respawn=True)], output=io.StringIO(), colour=False, grace_s=0.1)
+    result = graph.run(timeout_s=30)
+    assert result.exit_code == 0 and result.reason == "graph ended" and len(graph.start_times["player"]) == 1
+
+
+def test_respawn_is_read_from_the_graph_file():
+    graph = {"nodes": [{"name": "a", "module": "m", "respawn": True, "respawn_delay_s": 1.5}, {"name": "b", "module": "m"}]}
+    first, second = build_specs(graph)
+    assert (first.respawn, first.respawn_delay_s) == (True, 1.5) and (second.respawn, second.respawn_delay_s) == (False, 0)
+    with pytest.raises(ValueError, match="respawn_delay_s must be >= 0"):
+        build_specs({"nodes": [{"name": "a", "module": "m", "respawn": True, "respawn_delay_s": -1}]})
+
+
 def test_a_process_ignoring_sigint_is_stopped_by_sigterm():
     deaf = ("import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
             "print('ignoring', flush=True); time.sleep(60)")
