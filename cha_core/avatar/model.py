@@ -6,6 +6,7 @@ the file in later sessions; the avatar store node publishes it on /avatar.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -88,6 +89,14 @@ class GarmentData:
     bending_stiffness: float = 3.96e-5  # N m
     thickness: float = 4.7e-4     # m
 
+    def validate_material(self) -> None:
+        """Raise ValueError unless density and thickness are finite and > 0, the moduli finite and >= 0."""
+        for name in ("density", "thickness", "lame_mu", "lame_lambda", "bending_stiffness"):
+            value = getattr(self, name)
+            positive = name in ("density", "thickness")
+            if not math.isfinite(value) or value < 0 or (positive and value == 0):
+                raise ValueError(f"{name} must be finite and {'> 0' if positive else '>= 0'}, got {value}")
+
     def material(self) -> "Material":
         """The garment's cloth material as a cha_core.garments.Material (for the physics)."""
         from cha_core.garments.materials import Material
@@ -120,6 +129,7 @@ class Avatar:
         for garment in self.garments:
             try:
                 garment.mesh.validate(self.skeleton.bone_count)
+                garment.validate_material()
             except ValueError as error:
                 raise ValueError(f"garment {garment.name!r}: {error}") from error
         if len(self.shape_names) != len(self.shape_values):
