@@ -104,7 +104,9 @@ class LiveGraph:
 
         self.work_dir = Path(tempfile.mkdtemp(prefix="cha_live_"))
         env = launcher.graph_environment()
-        os.environ.update({key: env[key] for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE")})
+        env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 120))  # not the default domain other graphs use
+        os.environ.update({key: env[key] for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE",
+                                                     "FASTRTPS_DEFAULT_PROFILES_FILE")})
         graph = self.graph_for(self.work_dir)
         self.runner = launcher.ProcessGraph(launcher.build_specs(graph), env=env, log_dir=self.out / "logs",
                                             output=open(self.out / "launch.log", "w"),
@@ -217,7 +219,6 @@ def main(argv: list[str] | None = None) -> int:
                                       {name: dict(c) for name, c in watcher.counters.items()}))
                 print(f"{samples[-1].t_s:6.0f} s: {watcher.frames_in} frames in, {watcher.frames_out} out", flush=True)
     result = live.result
-    samples = [s for s in samples if s.t_s <= seconds]  # the bag player's duration: the live input
     print(f"\n`cha bench soak --minutes {args.minutes:g}` on {time.strftime('%Y-%m-%d')}, {os.cpu_count()} CPU cores: "
           f"bags/demo looped at 30 Hz as a live camera; graph exit {result.exit_code} ({result.reason})")
     print(window_table(samples))
