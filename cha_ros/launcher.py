@@ -26,8 +26,9 @@ node replaying the bag is added) and every node gets use_sim_time:=true. With
 overrides a parameter of one node (repeatable). Exit codes: 0 when the graph ended normally
 or by Ctrl-C/SIGTERM, 1 when a required node failed, 124 when --timeout expired.
 
-The environment defaults to ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the Fast DDS
-profile config/fastdds.xml (both only when not set already).
+The environment defaults to the Fast DDS profile config/fastdds.xml (loopback and shared
+memory only) with ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET, or LOCALHOST with another profile
+(both only when not set already; see graph_environment).
 """
 from __future__ import annotations
 
@@ -46,6 +47,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO / "config"
+PROFILE = CONFIG_DIR / "fastdds.xml"
 WHEN_VALUES = ("always", "bag", "camera")
 COLOURS = ("\033[36m", "\033[32m", "\033[33m", "\033[35m", "\033[34m", "\033[91m", "\033[92m", "\033[96m")
 RESET = "\033[0m"
@@ -327,9 +329,16 @@ def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = 
 
 
 def graph_environment(base: dict[str, str] | None = None) -> dict[str, str]:
+    """The nodes' environment: the Fast DDS profile config/fastdds.xml unless one is set, which
+    keeps every DDS socket on 127.0.0.1 (and the discovery multicast group joined on lo only).
+    With that profile the discovery range defaults to SUBNET: rmw_fastrtps's LOCALHOST range
+    adds two UDP sockets bound to 0.0.0.0 and to the host's address next to the profile's
+    transports (measured with psutil, tests/test_launcher.py). With another profile it
+    defaults to LOCALHOST."""
     env = dict(os.environ if base is None else base)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(CONFIG_DIR / "fastdds.xml"))
+    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(PROFILE))
+    own_profile = Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"]).resolve() == PROFILE
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET" if own_profile else "LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"
     python_path = [str(REPO)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])
     env["PYTHONPATH"] = os.pathsep.join(python_path)

@@ -238,3 +238,34 @@ def test_bag_replayed_through_graph_is_recorded(tmp_path, ros_env):
     # With --bag the recorder runs on the player's /clock: log times are bag times.
     echo_times = [log_time for topic, _, log_time, _ in messages if topic == "/echo"]
     assert abs(echo_times[-1] - echo_times[0] - 14 * 40_000_000) < 20_000_000
+
+
+SOCKETS = """
+import json, time, psutil, rclpy
+from rclpy.node import Node
+from std_msgs.msg import String
+rclpy.init()
+node = Node("exposure")
+node.create_publisher(String, "chatter", 10)
+node.create_subscription(String, "chatter", lambda _: None, 10)
+end = time.monotonic() + 1.5
+while time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.1)
+print(json.dumps([[c.type.name, c.laddr.ip, c.status] for c in psutil.Process().net_connections(kind="inet")]))
+"""
+
+
+def test_graph_nodes_bind_no_socket_beyond_loopback(ros_env):
+    import ipaddress
+    import json
+
+    from cha_ros.launcher import graph_environment
+
+    base = {k: v for k, v in ros_env.items() if k not in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE")}
+    env = graph_environment(base)
+    output = subprocess.run([PY, "-c", SOCKETS], env=env, capture_output=True, text=True, timeout=60, check=True)
+    sockets = json.loads(output.stdout.strip().splitlines()[-1])
+    assert sockets, "the node opened no DDS socket (shared memory only?)"
+    exposed = [s for s in sockets if not (ipaddress.ip_address(s[1]).is_loopback or ipaddress.ip_address(s[1]).is_multicast)]
+    assert exposed == [], f"sockets beyond 127.0.0.1: {exposed}"
+
