@@ -31,7 +31,7 @@ from cha_ros import launcher
 
 REPO = Path(__file__).resolve().parent.parent
 GRAPHS = ("graph_demo.yaml", "graph_saved_avatar.yaml")
-VERDICT_S = 0.05
+VERDICT_S = 0.02
 HANG_S = 10.0
 START_TIMEOUT_S = 120.0
 

@@ -12,12 +12,13 @@ Prints the table and the RSS growth per node after --warmup-s; writes out/bench/
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from cha_bench.fuzz import rss_mb
@@ -143,11 +144,29 @@ class LiveGraph:
         shutil.rmtree(self.work_dir, ignore_errors=True)
 
 
+def live_samples(samples: list[Sample]) -> list[Sample]:
+    """The samples up to the last window in which camera frames still came in."""
+    last = max((i for i in range(1, len(samples)) if samples[i].frames_in > samples[i - 1].frames_in), default=0)
+    return samples[:last + 1]
+
+
+def rss_table(samples: list[Sample], every_s: float = 60.0) -> str:
+    names = list(samples[0].rss_mb) if samples else []
+    lines = [f"{'t s':>6} " + " ".join(f"{name[:14]:>14}" for name in names) + "   (RSS MB)"]
+    next_row = 0.0
+    for sample in samples:
+        if sample.t_s >= next_row or sample is samples[-1]:
+            next_row = sample.t_s + every_s - 1e-6
+            lines.append(f"{sample.t_s:>6.0f} " + " ".join(f"{sample.rss_mb.get(name, float('nan')):>14.0f}"
+                                                           for name in names))
+    return "\n".join(lines)
+
+
 def growth_table(samples: list[Sample], warmup_s: float) -> tuple[str, dict[str, float]]:
     warm = next((s for s in samples if s.t_s >= warmup_s), samples[0])
     last = samples[-1]
     growth = {name: (last.rss_mb[name] - warm.rss_mb[name]) / warm.rss_mb[name]
-              for name in last.rss_mb if warm.rss_mb.get(name)}
+              for name in warm.rss_mb if last.rss_mb.get(name) and warm.rss_mb[name]}
     lines = [f"{'node':<16} {'RSS at ' + format(warm.t_s, '.0f') + ' s MB':>16} {'at end MB':>10} {'growth':>8} "
              f"{'max MB':>8}"]
     for name, value in growth.items():
@@ -222,6 +241,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n`cha bench soak --minutes {args.minutes:g}` on {time.strftime('%Y-%m-%d')}, {os.cpu_count()} CPU cores: "
           f"bags/demo looped at 30 Hz as a live camera; graph exit {result.exit_code} ({result.reason})")
     print(window_table(samples))
+    samples = live_samples(samples)
+    (args.out / "samples.json").write_text(json.dumps([asdict(sample) for sample in samples]))
+    print(f"\nRSS per node while the input was live (every {args.every_s:g} s in {args.out / 'samples.json'}):")
+    print(rss_table(samples))
     text, growth = growth_table(samples, args.warmup_s)
     print(f"\nRSS growth after the {args.warmup_s:.0f} s warm-up (limit {100 * GROWTH_LIMIT:.0f} %):\n{text}")
     plot(samples, args.warmup_s, args.out / "soak.png")
