@@ -6,7 +6,8 @@ counter) and the most frequent reasons, crashes (the process died; it is restart
 campaign goes on), hangs (no /diagnostics from the node for HANG_S while it runs, or none
 within HANG_S after the campaign), RSS before and after. Each message waits for the node's
 verdict (its drop report) up to VERDICT_S, so messages are not lost to newest-only queues;
-those not dropped were accepted (or replaced by a newer one in a depth-1 queue).
+those not dropped were accepted (or replaced by a newer one in a depth-1 queue). The dynamics
+node first gets bags/demo_avatar.npz (PRELOAD_AVATAR).
 
 bag_player and recorder are not fuzzed: they subscribe raw (bytes are stored, or only their
 arrival counts) and never deserialize.
@@ -34,6 +35,9 @@ GRAPHS = ("graph_demo.yaml", "graph_saved_avatar.yaml")
 VERDICT_S = 0.02
 HANG_S = 10.0
 START_TIMEOUT_S = 120.0
+PRELOAD_AVATAR = {"dynamics": REPO / "bags" / "demo_avatar.npz"}
+"""Nodes that get an avatar before the campaign (as the avatar store gives the dynamics node
+one in the graph), so that hostile body parameters reach the animation."""
 
 
 @dataclass
@@ -116,6 +120,7 @@ class Fuzzer:
         self.dropped = 0
         self.reasons: Counter = Counter()
         self.last_report = None
+        self.values: dict[str, str] = {}
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 100)
 
     def _on_diagnostics(self, msg) -> None:
@@ -124,6 +129,7 @@ class Fuzzer:
                 continue
             self.last_report = time.monotonic()
             values = {item.key: item.value for item in status.values}
+            self.values = values
             dropped = int(values.get("dropped", 0))
             if dropped > self.dropped and status.message.startswith("dropped"):  # the report of a new drop
                 self.reasons[reason_class(status.message)] += dropped - self.dropped
@@ -142,6 +148,16 @@ class Fuzzer:
         return self.spin_until(lambda: not alive() or (
             self.last_report is not None and all(p.get_subscription_count() > 0 for p in self.publishers.values())),
             timeout_s) and alive()
+
+    def preload_avatar(self, path: Path, timeout_s: float) -> bool:
+        """Publish the avatar file on `avatar` and wait until the node reports it as current, so
+        that hostile frames meet a loaded avatar (a hostile avatar is dropped and leaves it)."""
+        from cha_ros.avatar_store import read_avatar_file
+        from cha_ros.conversions import avatar_to_msg
+
+        avatar = read_avatar_file(path)
+        self.publishers["avatar"].publish(avatar_to_msg(avatar))
+        return self.spin_until(lambda: self.values.get("avatar_id") == avatar.avatar_id, timeout_s)
 
     def send(self, topic: str, msg) -> bool:
         """Publish and wait for the node's verdict; True when it dropped the message."""
@@ -200,6 +216,8 @@ def fuzz_node(label: str, entry: dict, count: int, seed: int, work_dir: Path, co
     try:
         if not fuzzer.wait_ready(START_TIMEOUT_S, alive=lambda: process.poll() is None):
             raise RuntimeError(f"{label} did not come up within {START_TIMEOUT_S:.0f} s (log: {log})")
+        if label in PRELOAD_AVATAR and not fuzzer.preload_avatar(PRELOAD_AVATAR[label], START_TIMEOUT_S):
+            raise RuntimeError(f"{label} did not take {PRELOAD_AVATAR[label]} (log: {log})")
         report.rss_before_mb = rss_mb(process.pid)
         progress = tqdm(total=count, desc=label, unit="msg", leave=False, mininterval=5.0)
         hanging = [False]

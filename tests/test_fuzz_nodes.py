@@ -14,7 +14,7 @@ pytest.importorskip("cha_msgs")
 
 from rclpy.parameter import Parameter  # noqa: E402
 
-from cha_bench.fuzz import Fuzzer, drive  # noqa: E402
+from cha_bench.fuzz import PRELOAD_AVATAR, Fuzzer, drive  # noqa: E402
 from cha_bench.fuzz_messages import NODE_TOPICS  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
@@ -48,7 +48,8 @@ def node_under_test(label: str, context, tmp_path: Path):
         parameters = {"load": str(store / "demo_avatar.npz"), "save_dir": str(store)}
     elif label == "dynamics":
         from cha_ros.dynamics_node import DynamicsNode as node_class
-        parameters = {"marker_rate_hz": 0.0}
+        # Skinning keeps the sample short; `cha bench fuzz` runs the graph's network+global solver.
+        parameters = {"solver": "skinning", "marker_rate_hz": 0.0}
     else:
         from cha_ros.rerun_bridge import RerunBridge as node_class
         parameters = {"output": str(tmp_path / "fuzz.rrd")}
@@ -63,6 +64,8 @@ def test_hostile_messages_are_dropped_with_a_reason_and_the_node_keeps_serving(l
     fuzzer.executor.add_node(node)
     try:
         assert fuzzer.wait_ready(30.0), f"{label} did not subscribe and report on /diagnostics"
+        if label in PRELOAD_AVATAR:
+            assert fuzzer.preload_avatar(PRELOAD_AVATAR[label], 60.0)
         assert drive(fuzzer, label, MESSAGES_PER_NODE, SEED) == MESSAGES_PER_NODE
         fuzzer.spin_until(lambda: False, 1.0)  # late verdicts (an image waiting for its parameters)
         # Most hostile messages are refused, each one reported with its reason, and none is
