@@ -145,8 +145,9 @@ class LiveGraph:
 
 
 def live_samples(samples: list[Sample]) -> list[Sample]:
-    """The samples up to the last window in which camera frames still came in."""
-    last = max((i for i in range(1, len(samples)) if samples[i].frames_in > samples[i - 1].frames_in), default=0)
+    """The samples taken while the input was live: up to the last one after which camera frames
+    still came in (the graph stops after that; its last window is partial)."""
+    last = max((i for i in range(len(samples) - 1) if samples[i + 1].frames_in > samples[i].frames_in), default=0)
     return samples[:last + 1]
 
 
@@ -220,9 +221,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--every-s", type=float, default=10.0, help="sampling period")
     parser.add_argument("--warmup-s", type=float, default=60.0, help="RSS growth is measured from here")
     parser.add_argument("--out", type=Path, default=REPO / "out/bench/soak")
+    parser.add_argument("--samples", type=Path, help="report on the samples.json of an earlier run instead of running")
     args = parser.parse_args(argv)
-    seconds = 60.0 * args.minutes
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.samples:
+        saved = json.loads(args.samples.read_text())
+        print(f"\n`cha bench soak` samples of {saved['date']} ({saved['command']}), {saved['cores']} CPU cores")
+        return report([Sample(**sample) for sample in saved["samples"]], args)
+    seconds = 60.0 * args.minutes
     samples: list[Sample] = []
     with LiveGraph(lambda work_dir: soak_graph(seconds, work_dir), args.out, seconds + 120) as live:
         next_sample = live.started + args.every_s
@@ -238,11 +244,18 @@ def main(argv: list[str] | None = None) -> int:
                                       {name: dict(c) for name, c in watcher.counters.items()}))
                 print(f"{samples[-1].t_s:6.0f} s: {watcher.frames_in} frames in, {watcher.frames_out} out", flush=True)
     result = live.result
-    print(f"\n`cha bench soak --minutes {args.minutes:g}` on {time.strftime('%Y-%m-%d')}, {os.cpu_count()} CPU cores: "
+    command = f"cha bench soak --minutes {args.minutes:g}"
+    (args.out / "samples.json").write_text(json.dumps({
+        "command": command, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cores": os.cpu_count(),
+        "samples": [asdict(sample) for sample in samples]}))
+    print(f"\n`{command}` on {time.strftime('%Y-%m-%d')}, {os.cpu_count()} CPU cores: "
           f"bags/demo looped at 30 Hz as a live camera; graph exit {result.exit_code} ({result.reason})")
+    return report(samples, args)
+
+
+def report(samples: list[Sample], args) -> int:
     print(window_table(samples))
     samples = live_samples(samples)
-    (args.out / "samples.json").write_text(json.dumps([asdict(sample) for sample in samples]))
     print(f"\nRSS per node while the input was live (every {args.every_s:g} s in {args.out / 'samples.json'}):")
     print(rss_table(samples))
     text, growth = growth_table(samples, args.warmup_s)
