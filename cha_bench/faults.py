@@ -3,11 +3,12 @@ brings it back.
 
 The graph is config/graph_saved_avatar.yaml on bags/demo as `cha bench soak` runs it (looped,
 restamped as a live camera), every node with `respawn: true`. For each node: the launcher's
-restart after the kill, the new process's start (its first /diagnostics report; bag_player and
-recorder report none), the time from that start to the next /avatar_frame (the goal is <= 2 s),
-the longest /avatar_frame gap around the kill, and whether the latched /avatar came back
-(a new latched avatar for the avatar store; the dynamics node streams again only once it has
-the store's latched avatar).
+restart after the kill; the new process's start (its first /diagnostics report; for
+bag_player, which reports none, its first camera frame; the recorder has neither); the time
+from that start to the next /avatar_frame (the goal is <= 2 s); the longest /avatar_frame gap
+from the kill to SETTLE_S after that frame; and whether the latched /avatar came back (a new
+latched avatar from the restarted store; the dynamics node streams again only once it has the
+store's latched avatar).
 """
 from __future__ import annotations
 
@@ -54,15 +55,18 @@ def kill_and_watch(live: LiveGraph, name: str) -> KillReport:
     live.spin_until(lambda: len(runner.start_times[name]) > starts, BACK_TIMEOUT_S)
     restarted_at = runner.start_times[name][-1] if len(runner.start_times[name]) > starts else None
     up_at = None
-    if restarted_at is not None and live.spin_until(lambda: watcher.report_times.get(name, 0.0) > restarted_at,
-                                                    BACK_TIMEOUT_S if name not in ("bag_player", "recorder") else 0.0):
-        up_at = watcher.report_times[name]
+    if name == "bag_player":  # no /diagnostics: up once camera frames flow again
+        if restarted_at is not None and live.spin_until(lambda: watcher.last_image_time > restarted_at, BACK_TIMEOUT_S):
+            up_at = watcher.last_image_time
+    elif name != "recorder" and restarted_at is not None:
+        if live.spin_until(lambda: watcher.report_times.get(name, 0.0) > restarted_at, BACK_TIMEOUT_S):
+            up_at = watcher.report_times[name]
     reference = up_at or restarted_at or killed_at
     live.spin_until(lambda: watcher.frame_times and watcher.frame_times[-1] > reference, BACK_TIMEOUT_S)
     frame_at = next((t for t in watcher.frame_times if t > reference), None)
     live.spin_until(lambda: False, SETTLE_S)
-    around = [t for t in watcher.frame_times if t >= killed_at - 1.0]
-    gaps = [b - a for a, b in zip(around, around[1:])] + ([around[0] - killed_at] if around else [])
+    around = [killed_at] + [t for t in watcher.frame_times if t >= killed_at] + [time.monotonic()]
+    gaps = [b - a for a, b in zip(around, around[1:])]
     relatched = "-"
     if name == "avatar_store":
         relatched = "yes" if len(watcher.avatar_times) > avatars else "NO"

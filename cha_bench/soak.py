@@ -50,7 +50,7 @@ def soak_graph(seconds: float, work_dir: Path) -> dict:
 class Watcher:
     """Counts frames in and out (raw, nothing deserialized), keeps each node's latest
     /diagnostics counters and the receive times (time.monotonic()) of avatar frames, latched
-    avatars and each node's latest /diagnostics report."""
+    avatars, the latest camera frame and each node's latest /diagnostics report."""
 
     def __init__(self, context):
         from diagnostic_msgs.msg import DiagnosticArray
@@ -65,19 +65,21 @@ class Watcher:
         self.executor.add_node(self.node)
         self.frames_in = self.frames_out = 0
         self.counters: dict[str, dict[str, int]] = {}
+        self.last_image_time = 0.0
         self.frame_times: list[float] = []
         self.avatar_times: list[float] = []
         self.report_times: dict[str, float] = {}
-        self.node.create_subscription(get_message("sensor_msgs/Image"), "/camera/image_raw",
-                                      lambda _: self._count("frames_in"), SENSOR_STREAM, raw=True)
+        self.node.create_subscription(get_message("sensor_msgs/Image"), "/camera/image_raw", self._on_image,
+                                      SENSOR_STREAM, raw=True)
         self.node.create_subscription(get_message("cha_msgs/AvatarFrame"), "/avatar_frame", self._on_frame,
                                       SENSOR_STREAM, raw=True)
         self.node.create_subscription(get_message("cha_msgs/AvatarModel"), "/avatar",
                                       lambda _: self.avatar_times.append(time.monotonic()), LATCHED, raw=True)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 100)
 
-    def _count(self, name: str) -> None:
-        setattr(self, name, getattr(self, name) + 1)
+    def _on_image(self, _) -> None:
+        self.frames_in += 1
+        self.last_image_time = time.monotonic()
 
     def _on_frame(self, _) -> None:
         self.frames_out += 1
