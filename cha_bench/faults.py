@@ -13,6 +13,7 @@ store's latched avatar).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import signal
 import time
@@ -58,15 +59,15 @@ def kill_and_watch(live: LiveGraph, name: str) -> KillReport:
     if name == "bag_player":  # no /diagnostics: up once camera frames flow again
         if restarted_at is not None and live.spin_until(lambda: watcher.last_image_time > restarted_at, BACK_TIMEOUT_S):
             up_at = watcher.last_image_time
-    elif name != "recorder" and restarted_at is not None:
-        if live.spin_until(lambda: watcher.report_times.get(name, 0.0) > restarted_at, BACK_TIMEOUT_S):
-            up_at = watcher.report_times[name]
+    elif name != "recorder" and restarted_at is not None and live.spin_until(
+            lambda: watcher.report_times.get(name, 0.0) > restarted_at, BACK_TIMEOUT_S):
+        up_at = watcher.report_times[name]
     reference = up_at or restarted_at or killed_at
     live.spin_until(lambda: watcher.frame_times and watcher.frame_times[-1] > reference, BACK_TIMEOUT_S)
     frame_at = next((t for t in watcher.frame_times if t > reference), None)
     live.spin_until(lambda: False, SETTLE_S)
     around = [killed_at] + [t for t in watcher.frame_times if t >= killed_at] + [time.monotonic()]
-    gaps = [b - a for a, b in zip(around, around[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(around)]
     relatched = "-"
     if name == "avatar_store":
         relatched = "yes" if len(watcher.avatar_times) > avatars else "NO"

@@ -101,7 +101,7 @@ class LiveGraph:
     def __init__(self, graph_for, out: Path, timeout_s: float):
         self.graph_for, self.out, self.timeout_s = graph_for, out, timeout_s
 
-    def __enter__(self) -> "LiveGraph":
+    def __enter__(self) -> LiveGraph:
         import rclpy
         from rclpy.context import Context
 

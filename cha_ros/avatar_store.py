@@ -10,7 +10,7 @@ sub `avatar_edit` (std_msgs/String) when `edits` is on: one JSON (or YAML) edit 
 (cha_core.cloth.editing.apply_edit). The edited avatar (version + 1) is published latched on
 `avatar` (and saved, with `save_dir`); a bad command is logged, reported on /diagnostics and
 ignored. A command is a flat mapping of strings and numbers of at most MAX_EDIT_CHARS
-characters, without YAML aliases (no YAML bombs).
+characters, without YAML aliases (no YAML bombs) or deep nesting.
 
 Avatar files lie in the store directory `store_dir` (`load` and `save_dir` must lie in it when
 it is set; by default it is `save_dir`, else the folder of `load`): a swap's `from` is a file
@@ -32,6 +32,7 @@ from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message
 from cha_ros.node_tools import LATCHED, Diagnostics, declare, guarded, run_node
 
 MAX_EDIT_CHARS = 10_000
+MAX_EDIT_NESTING = 4
 AVATAR_FILE_ERRORS = (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError)
 """What a missing, truncated or foreign .npz file raises from load_avatar."""
 
@@ -65,11 +66,19 @@ class EditCommandLoader(yaml.SafeLoader):
 
 def parse_edit_command(text: str) -> dict:
     """The edit command in a JSON/YAML string as a dict of strings and numbers; ValueError when it
-    is longer than MAX_EDIT_CHARS, not JSON/YAML, not a flat mapping, or uses aliases."""
+    is longer than MAX_EDIT_CHARS, nests brackets deeper than MAX_EDIT_NESTING, is not JSON/YAML,
+    not a flat mapping, or uses aliases."""
     if len(text) > MAX_EDIT_CHARS:
         raise ValueError(f"edit command has {len(text)} characters, more than {MAX_EDIT_CHARS}")
+    # PyYAML takes time quadratic in the nesting depth (0.5 s at 600 levels): refuse deep nesting first.
+    depth = deepest = 0
+    for character in text:
+        depth += (character in "[{") - (character in "]}")
+        deepest = max(deepest, depth)
+    if deepest > MAX_EDIT_NESTING:
+        raise ValueError(f"edit command is not JSON/YAML of a flat mapping: brackets nested {deepest} deep")
     try:
-        command = yaml.load(text, Loader=EditCommandLoader)  # noqa: S506 - a SafeLoader without aliases
+        command = yaml.load(text, Loader=EditCommandLoader)
     except (yaml.YAMLError, RecursionError) as error:
         raise ValueError(f"edit command is not JSON/YAML: {str(error)[:200]}") from error
     if not isinstance(command, dict):

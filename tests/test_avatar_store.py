@@ -146,7 +146,7 @@ def test_an_edit_command_publishes_the_edited_avatar_as_a_new_version(rclpy_cont
     ('{"op": "swap", "garment": "sleeve", "from": "../arm.npz"}', "'../arm.npz' is outside the store directory"),
     ('{"op": ["lol", "lol"], "garment": "sleeve"}', "must be strings or numbers"),
     ("a: &a [lol, lol]\nb: &b [*a, *a, *a]\nop: *b", "aliases (*name) are not allowed"),
-    ("[" * 5000 + "]" * 5000, "not JSON/YAML"),
+    ("[" * 5000 + "]" * 5000, "brackets nested 5000 deep"),
     ("x" * 10_001, "more than 10000"),
 ])
 def test_a_bad_edit_command_is_reported_and_ignored(rclpy_context, executor, tmp_path, command, reason):
