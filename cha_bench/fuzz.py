@@ -18,6 +18,7 @@ import argparse
 import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -252,11 +253,11 @@ def fuzz_node(label: str, entry: dict, count: int, seed: int, work_dir: Path, co
         report.seconds = time.monotonic() - started
         fuzzer.close()
         if process.poll() is None:
-            os.killpg(process.pid, 2)
+            os.killpg(process.pid, signal.SIGINT)
             try:
                 process.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                os.killpg(process.pid, 9)
+                os.killpg(process.pid, signal.SIGKILL)
                 process.wait()
     return report
 
