@@ -101,7 +101,7 @@ class Fuzzer:
     """An rclpy probe with a publisher on each of a node's topics that follows the node's
     /diagnostics (its `dropped` counter, drop reasons and liveness)."""
 
-    def __init__(self, context, node_name: str, topics: list[str], executor=None):
+    def __init__(self, context, node_name: str, topics: list[str], executor=None, verdict_s: float = VERDICT_S):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
@@ -116,6 +116,7 @@ class Fuzzer:
         self.executor = executor or SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self.full_name = "/" + node_name
+        self.verdict_s = verdict_s
         self.publishers = {topic: self.node.create_publisher(get_message(TOPIC_TYPES[topic]), topic, qos)
                            for topic in topics}
         self.dropped = 0
@@ -164,7 +165,7 @@ class Fuzzer:
         """Publish and wait for the node's verdict; True when it dropped the message."""
         before = self.dropped
         self.publishers[topic].publish(msg)
-        return self.spin_until(lambda: self.dropped > before, VERDICT_S)
+        return self.spin_until(lambda: self.dropped > before, self.verdict_s)
 
     def close(self) -> None:
         self.executor.remove_node(self.node)
