@@ -13,6 +13,10 @@ Graph YAML format:
         remaps: {in: /camera/image} # optional: -r from:=to
         required: true              # default true: a non-zero exit stops the graph (exit 1)
         exit_ends_graph: false      # true: exit 0 ends the graph (after grace_s) with exit 0
+        respawn: false              # true: restart the node whenever it exits (killed, crashed or
+                                    # done), as ros2 launch does; an exit_ends_graph node's exit 0
+                                    # still ends the graph. A respawning node never fails the graph.
+        respawn_delay_s: 0.0        # wait this long before each restart
         when: always                # always | bag (only with --bag) | camera (only without --bag)
                                     # | recorded_body (--bag whose bag has recorded body parameters)
                                     # | estimated_body (no --bag, or a bag without them)
@@ -26,8 +30,9 @@ bags hold camera topics only); the launcher prints which case it found. With
 overrides a parameter of one node (repeatable). Exit codes: 0 when the graph ended normally
 or by Ctrl-C/SIGTERM, 1 when a required node failed, 124 when --timeout expired.
 
-The environment defaults to ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the Fast DDS
-profile config/fastdds.xml (both only when not set already).
+The environment defaults to the Fast DDS profile config/fastdds.xml (loopback and shared
+memory only) with ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET, or LOCALHOST with another profile
+(both only when not set already; see graph_environment).
 
 Paths: the graph file and --bag are taken relative to the current directory (the graph also as
 a name in config/); the nodes run in the repository, so relative paths inside the graph, its
@@ -51,6 +56,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO / "config"
+PROFILE = CONFIG_DIR / "fastdds.xml"
 WHEN_VALUES = ("always", "bag", "camera", "recorded_body", "estimated_body")
 BODY_PARAMS_TYPE = "cha_msgs/msg/BodyParams"
 COLOURS = ("\033[36m", "\033[32m", "\033[33m", "\033[35m", "\033[34m", "\033[91m", "\033[92m", "\033[96m")
@@ -67,6 +73,8 @@ class ProcessSpec:
     argv: list[str]
     required: bool = True
     exit_ends_graph: bool = False
+    respawn: bool = False
+    respawn_delay_s: float = 0.0
 
 
 @dataclass
@@ -97,6 +105,9 @@ class ProcessGraph:
         self.grace_s = grace_s
         self.stop_grace_s = stop_grace_s
         self.processes: dict[str, subprocess.Popen] = {}
+        self.start_times: dict[str, list[float]] = {name: [] for name in names}
+        """time.monotonic() of every start of each process (respawns included)."""
+        self._started: list[subprocess.Popen] = []
         self._readers: list[threading.Thread] = []
         self._lock = threading.Lock()
         self._stop_requested = threading.Event()
@@ -110,9 +121,9 @@ class ProcessGraph:
         label = f"[{name}]".ljust(self._width + 2)
         return f"{COLOURS[index % len(COLOURS)]}{label}{RESET} " if self.colour else f"{label} "
 
-    def _pump(self, index: int, name: str, stream: IO[bytes]) -> None:
+    def _pump(self, index: int, name: str, stream: IO[bytes], log_mode: str) -> None:
         prefix = self._prefix(index, name)
-        log_file = open(self.log_dir / f"{name}.log", "w") if self.log_dir else None
+        log_file = open(self.log_dir / f"{name}.log", log_mode) if self.log_dir else None
         try:
             for raw_line in iter(stream.readline, b""):
                 line = raw_line.decode(errors="replace").rstrip("\n")
@@ -135,15 +146,23 @@ class ProcessGraph:
     def start(self) -> None:
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-        for index, spec in enumerate(self.specs):
-            process = subprocess.Popen(spec.argv, env=self.env, cwd=self.cwd, stdout=subprocess.PIPE,
-                                       stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       start_new_session=True)
-            self.processes[spec.name] = process
-            reader = threading.Thread(target=self._pump, args=(index, spec.name, process.stdout), daemon=True)
-            reader.start()
-            self._readers.append(reader)
-            self.say(f"started {spec.name} (pid {process.pid})")
+        for index in range(len(self.specs)):
+            self._start_one(index)
+
+    def _start_one(self, index: int) -> None:
+        spec = self.specs[index]
+        restart = bool(self.start_times[spec.name])
+        process = subprocess.Popen(spec.argv, env=self.env, cwd=self.cwd, stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                   start_new_session=True)
+        self.start_times[spec.name].append(time.monotonic())
+        self.processes[spec.name] = process
+        self._started.append(process)
+        reader = threading.Thread(target=self._pump, args=(index, spec.name, process.stdout, "a" if restart else "w"),
+                                  daemon=True)
+        reader.start()
+        self._readers.append(reader)
+        self.say(f"{'respawned' if restart else 'started'} {spec.name} (pid {process.pid})")
 
     def stop(self) -> list[str]:
         """SIGINT every live process group, wait up to stop_grace_s; SIGTERM the rest (a process
@@ -168,7 +187,7 @@ class ProcessGraph:
             _signal_group(live[name], signal.SIGKILL)
             live[name].wait()
         # Children of a node that outlived it (same process group) go too.
-        for process in self.processes.values():
+        for process in self._started:
             _signal_group(process, signal.SIGKILL)
         for reader in self._readers:
             reader.join(timeout=1.0)
@@ -179,6 +198,7 @@ class ProcessGraph:
         self.start()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         reported: set[str] = set()
+        respawn_at: dict[int, float] = {}
         ending_at = None
         result = None
         try:
@@ -187,9 +207,18 @@ class ProcessGraph:
                     result = RunResult(0, "stopped by signal")
                     break
                 now = time.monotonic()
-                for spec in self.specs:
+                for index, spec in enumerate(self.specs):
+                    if index in respawn_at:
+                        if now >= respawn_at[index] and ending_at is None:
+                            del respawn_at[index]
+                            self._start_one(index)
+                        continue
                     code = self.processes[spec.name].poll()
                     if code is None or spec.name in reported:
+                        continue
+                    if spec.respawn and not (code == 0 and spec.exit_ends_graph) and ending_at is None:
+                        self.say(f"{spec.name} exited with code {code}: respawn in {spec.respawn_delay_s:g} s")
+                        respawn_at[index] = now + spec.respawn_delay_s
                         continue
                     reported.add(spec.name)
                     self.say(f"{spec.name} exited with code {code}")
@@ -313,8 +342,12 @@ def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = 
             remaps[graph["camera_topic"]] = camera_topic
         for source, target in remaps.items():
             argv += ["-r", f"{source}:={target}"]
+        respawn_delay_s = float(node.get("respawn_delay_s", 0.0))
+        if not respawn_delay_s >= 0.0:
+            raise ValueError(f"node {node['name']}: respawn_delay_s must be >= 0, got {respawn_delay_s}")
         specs.append(ProcessSpec(node["name"], argv, required=bool(node.get("required", True)),
-                                 exit_ends_graph=bool(node.get("exit_ends_graph", False))))
+                                 exit_ends_graph=bool(node.get("exit_ends_graph", False)),
+                                 respawn=bool(node.get("respawn", False)), respawn_delay_s=respawn_delay_s))
     unknown = set(per_node) - {spec.name for spec in specs}
     if unknown:
         raise ValueError(f"--set names nodes not in the graph: {sorted(unknown)}")
@@ -322,9 +355,16 @@ def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = 
 
 
 def graph_environment(base: dict[str, str] | None = None) -> dict[str, str]:
+    """The nodes' environment: the Fast DDS profile config/fastdds.xml unless one is set, which
+    keeps every DDS socket on 127.0.0.1 (and the discovery multicast group joined on lo only).
+    With that profile the discovery range defaults to SUBNET: rmw_fastrtps's LOCALHOST range
+    adds two UDP sockets bound to 0.0.0.0 and to the host's address next to the profile's
+    transports (measured with psutil, tests/test_launcher.py). With another profile it
+    defaults to LOCALHOST."""
     env = dict(os.environ if base is None else base)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(CONFIG_DIR / "fastdds.xml"))
+    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(PROFILE))
+    own_profile = Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"]).resolve() == PROFILE
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET" if own_profile else "LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"
     python_path = [str(REPO)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])
     env["PYTHONPATH"] = os.pathsep.join(python_path)
