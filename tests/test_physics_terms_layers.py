@@ -37,12 +37,12 @@ def test_each_switch_removes_exactly_its_term():
     parts = {name: total - energy(EnergyTerms(**{name: False})) for name in TERM_NAMES}
     assert abs(parts["strain"] - float(strain_energy(x, topology, params)[0])) < 1e-9 * abs(total)
     assert abs(parts["gravity"] - float(gravity_energy(x, masses)[0])) < 1e-12
-    assert parts["separation"] == 0.0                     # no layers in this problem
+    assert parts["separation"] == 0.0 and parts["friction"] == 0.0   # no layers, no friction lag in this problem
     assert all(parts[name] > 0 for name in ("inertia", "strain", "bending", "collision"))
     assert energy(EnergyTerms.only()) == 0.0
     assert EnergyTerms.only("gravity", "inertia").enabled() == ("inertia", "gravity")
     with pytest.raises(ValueError, match="unknown terms"):
-        EnergyTerms.only("friction")
+        EnergyTerms.only("wind")
     with pytest.raises(ValueError, match="must be a bool"):
         SolverConfig(terms=EnergyTerms(inertia=1)).validate()
 

@@ -28,8 +28,8 @@ Both: no material damping (tri_kd = edge_kd = 0), so dissipation is the implicit
 alone, as in our solver. Body contact: newton's soft contact, a linear penalty
 f = k_c (r − d) n inside the particle radius r, with r = our collision margin (2 mm) and k_c
 chosen so that at 1 mm depth the force equals our cubic hinge's 3k(1 mm)² (k_c = 3 k ε);
-plus Coulomb friction (mu, 0 by default: ours is frictionless). Self-collision is off by
-default (our solver has none). What differs and cannot be mapped: integrator accuracy (a fixed
+plus Coulomb friction (mu; by default the reference solver's μ of cloth on skin,
+cha_core.physics.coulomb). Self-collision is off by default (our solver has none). What differs and cannot be mapped: integrator accuracy (a fixed
 number of PD/PCG or VBD iterations per substep vs our Newton solved to a tolerance once per
 frame), the contact model (closest point with a mesh-sign test vs our tangent-plane hinge),
 and substepping (the body is interpolated linearly between frames).
@@ -42,6 +42,7 @@ import numpy as np
 
 from cha_core.avatar.materials import Material
 from cha_core.physics.collision import DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS
+from cha_core.physics.coulomb import DEFAULT_FRICTION_COEFFICIENT
 from cha_core.physics.gravity import STANDARD_GRAVITY
 
 SOLVERS = ("style3d", "vbd")
@@ -69,7 +70,7 @@ class NewtonConfig:
     contact_radius: float = DEFAULT_COLLISION_MARGIN_M
     contact_stiffness: float | None = None
     contact_damping: float = 0.0
-    friction: float = 0.0
+    friction: float = DEFAULT_FRICTION_COEFFICIENT
     contact_gap: float = 0.05
     self_collision: bool = False
     gravity: tuple[float, float, float] = STANDARD_GRAVITY

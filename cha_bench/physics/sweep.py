@@ -222,4 +222,5 @@ def describe(config: SolverConfig | NewtonConfig) -> str:
     precision = "f32" if config.dtype == torch.float32 else "f64"
     hessian = " projected" if config.hessian == "projected" else ""
     linear = " superlu" if config.linear_solver == "superlu" else ""
-    return f"{config.method} tol={config.tolerance:g} it<={config.max_iterations} {precision}{hessian}{linear}"
+    return (f"{config.method} tol={config.tolerance:g} it<={config.max_iterations} {precision}{hessian}{linear}"
+            f" mu={config.friction_coefficient:g}")

@@ -35,6 +35,12 @@ class BodyContact:
     normal: np.ndarray
     signed_distance: np.ndarray
 
+    def displacement(self, body_motion: np.ndarray, body_faces: np.ndarray) -> np.ndarray:
+        """(P, 3) m: how far the body point under each vertex (same face, same barycentrics) moves
+        when the body vertices move by body_motion (N, 3) m; body_faces (M, 3)."""
+        corners = np.asarray(body_motion, np.float64)[np.asarray(body_faces, np.int64)[self.face]]
+        return np.einsum("pk,pkj->pj", self.barycentric, corners)
+
 
 def body_contacts(points: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
                   previous_faces: np.ndarray | None = None, surface: SurfaceQuery | None = None
@@ -71,6 +77,12 @@ def hinge_penalty(distance: torch.Tensor, margin: float, stiffness: float | torc
     """k max(ε − d, 0)³ elementwise (J): zero beyond the margin ε, C² at it."""
     depth = torch.clamp(margin - distance, min=0.0)
     return stiffness * depth * depth * depth
+
+
+def hinge_force(distance: torch.Tensor, margin: float, stiffness: float | torch.Tensor) -> torch.Tensor:
+    """3k max(ε − d, 0)² elementwise (N): the magnitude −∂/∂d of hinge_penalty, the normal force."""
+    depth = torch.clamp(margin - distance, min=0.0)
+    return 3.0 * stiffness * depth * depth
 
 
 def collision_energy(x: torch.Tensor, contact_points: torch.Tensor, contact_normals: torch.Tensor,

@@ -1,15 +1,18 @@
 """The incremental potential of one implicit Euler step (inertia + strain + bending + gravity +
-body collision + separation from other garments, each switchable with EnergyTerms) and its
-per-element Hessian blocks for Newton (analytic StVK, exact or PSD-projected; Gauss–Newton
-bending; exact collision)."""
+body collision + lagged Coulomb friction + separation from other garments, each switchable with
+EnergyTerms) and its per-element Hessian blocks for Newton (analytic StVK, exact or PSD-projected;
+Gauss–Newton bending; exact collision; PSD-projected friction)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from cha_core.physics.bending import bending_energy
-from cha_core.physics.collision import collision_energy
+from cha_core.physics.collision import BodyContact, collision_energy, hinge_force
+from cha_core.physics.coulomb import (DEFAULT_FRICTION_VELOCITY, LaggedFriction, coulomb_friction_energy,
+                                      coulomb_friction_hessians, lagged_friction)
 from cha_core.physics.gravity import STANDARD_GRAVITY, gravity_energy
 from cha_core.physics.inertia import inertia_energy
 from cha_core.physics.parameters import ClothParameters
@@ -24,7 +27,10 @@ class StepProblem:
     """Everything fixed during one frame's minimisation (B = 1 inside the solver, shapes (1, V, 3)).
 
     x_current, x_previous: the last two garment states; contact_points, contact_normals: body
-    contacts per vertex; masses (1, V); dt s; margin m; stiffness J/m³."""
+    contacts per vertex; masses (1, V); dt s; margin m; stiffness J/m³; friction_coefficient μ
+    and friction_velocity ε_v m/s of the Coulomb friction (cha_core.physics.coulomb), friction
+    its lag at the current contact linearisation (None: no friction); body_motion (N, 3) m: the
+    body vertices' displacement over the step (None: a still body)."""
 
     topology: ClothTopology
     params: ClothParameters
@@ -39,11 +45,42 @@ class StepProblem:
     gravity: tuple[float, float, float] = STANDARD_GRAVITY
     terms: EnergyTerms = EnergyTerms()
     layers: tuple[LayerTerm, ...] = field(default_factory=tuple)
+    friction_coefficient: float = 0.0
+    friction_velocity: float = DEFAULT_FRICTION_VELOCITY
+    friction: LaggedFriction | None = None
+    body_motion: np.ndarray | None = None
+
+    @property
+    def has_friction(self) -> bool:
+        """Whether friction acts: its switch and collision (whose normal force it scales) on, μ > 0."""
+        return self.terms.friction and self.terms.collision and self.friction_coefficient > 0
+
+    def lag_friction(self, contact: BodyContact, at: torch.Tensor, body_faces: np.ndarray) -> LaggedFriction:
+        """The friction lag of body contacts found at positions `at` (1, V, 3): λ the collision
+        hinge's normal force there, T from the contact normals, Δb the contact points' motion."""
+        dtype = self.x_current.dtype
+        points = torch.as_tensor(contact.point, dtype=dtype)[None]
+        normals = torch.as_tensor(contact.normal, dtype=dtype)[None]
+        force = hinge_force(((at.detach().to(dtype) - points) * normals).sum(-1), self.collision_margin,
+                            self.collision_stiffness)
+        motion = (np.zeros_like(contact.point) if self.body_motion is None
+                  else contact.displacement(self.body_motion, body_faces))
+        return lagged_friction(force, normals, torch.as_tensor(motion, dtype=dtype)[None],
+                               self.friction_coefficient, self.friction_velocity, self.dt)
+
+    def relinearise(self, contact: BodyContact, at: torch.Tensor, body_faces: np.ndarray) -> None:
+        """Take the tangent planes of body contacts found at `at` (1, V, 3) and, with friction,
+        lag the friction there."""
+        dtype = self.x_current.dtype
+        self.contact_points = torch.as_tensor(contact.point, dtype=dtype)[None]
+        self.contact_normals = torch.as_tensor(contact.normal, dtype=dtype)[None]
+        if self.has_friction:
+            self.friction = self.lag_friction(contact, at, body_faces)
 
 
 def incremental_potential(x: torch.Tensor, problem: StepProblem) -> torch.Tensor:
-    """E(x) = inertia + strain + bending + gravity + collision + separation (the terms switched on
-    in problem.terms), (B,) J for x (B, V, 3)."""
+    """E(x) = inertia + strain + bending + gravity + collision + friction + separation (the terms
+    switched on in problem.terms; friction where the problem has a lag), (B,) J for x (B, V, 3)."""
     terms = problem.terms
     energy = x.new_zeros(x.shape[0])
     if terms.inertia:
@@ -57,6 +94,8 @@ def incremental_potential(x: torch.Tensor, problem: StepProblem) -> torch.Tensor
     if terms.collision:
         energy = energy + collision_energy(x, problem.contact_points, problem.contact_normals,
                                            problem.collision_margin, problem.collision_stiffness)
+    if terms.friction and problem.friction is not None:
+        energy = energy + coulomb_friction_energy(x, problem.x_current, problem.friction)
     if terms.separation:
         for layer in problem.layers:
             energy = energy + layer.energy(x)
@@ -126,7 +165,8 @@ def element_hessians(x: torch.Tensor, problem: StepProblem, faces: torch.Tensor,
     """Hessian blocks at x (1, V, 3) of the given (active) faces and hinges.
 
     Returns membrane (F', 9, 9) (PSD-projected, or exact without project_membrane), bending
-    (H', 12, 12, Gauss–Newton, PSD) and collision (V, 3, 3, exact) blocks; a term switched off in
+    (H', 12, 12, Gauss–Newton, PSD) and per-vertex body blocks (V, 3, 3: exact collision plus the
+    PSD-projected friction where the problem has a lag); a term switched off in
     problem.terms gives zero blocks. The inertia Hessian (diagonal M/Δt²), gravity (zero) and
     the layer terms are added by the caller.
     """
@@ -149,4 +189,6 @@ def element_hessians(x: torch.Tensor, problem: StepProblem, faces: torch.Tensor,
     depth = torch.clamp(problem.collision_margin - distance, min=0.0) if terms.collision else torch.zeros_like(distance)
     collision = ((6.0 * problem.collision_stiffness * depth)[:, None, None]
                  * normals[:, :, None] * normals[:, None, :])
+    if terms.friction and problem.friction is not None:
+        collision = collision + coulomb_friction_hessians(x, problem.x_current, problem.friction)
     return membrane, bending, collision

@@ -1,8 +1,9 @@
 """Reference implicit cloth solver: each frame minimises the incremental potential.
 
 One step from state (x_t, x_{t−1}) to x_{t+1} = argmin_x E(x), E = inertia (Eq. 15) + StVK strain
-(Eq. 16) + bending (Eq. 10) + gravity (Eq. 11) + body collision (Eq. 12), the same physics the
-network is trained on, solved to a stated tolerance:
+(Eq. 16) + bending (Eq. 10) + gravity (Eq. 11) + body collision (Eq. 12) + lagged Coulomb friction
+against the body (cha_core.physics.coulomb; μ = SolverConfig.friction_coefficient, 0 switches it
+off and leaves the frictionless solve unchanged), solved to a stated tolerance:
 
     converged  <=>  max_i ‖∇_i E(x)‖ / max(m_i, m̄)  <=  tolerance   (residual acceleration, m/s²)
 
@@ -28,7 +29,10 @@ tolerances above that floor. Methods:
 - "lbfgs": torch.optim.LBFGS with strong-Wolfe line search on mass-scaled coordinates
   z = √m x / Δt (the inertia Hessian becomes the identity).
 Contacts are linearised at the start of each contact round and re-found at the solution;
-another round runs while some vertex is still inside the body (up to contact_rounds).
+another round runs while some vertex is still inside the body (up to contact_rounds). Friction's
+normal forces and tangent bases are lagged: the first from the contacts of x_t on the body it was
+solved against (the previous step's equilibrium), then from each relinearisation (body stage,
+contact round) at that minimisation's solution.
 When the body moves far in one frame (the state carries the body it was solved against), the
 step first follows the body in stages: the body is interpolated from its last position to the
 new one so that no body vertex moves more than body_stage_m per stage, and each stage is
@@ -63,6 +67,7 @@ from cha_core.avatar.materials import Material
 from cha_core.physics.checks import check_finite
 from cha_core.physics.collision import (DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS,
                                         BodyContact, body_contacts)
+from cha_core.physics.coulomb import DEFAULT_FRICTION_COEFFICIENT, DEFAULT_FRICTION_VELOCITY
 from cha_core.physics.gravity import STANDARD_GRAVITY
 from cha_core.physics.parameters import ClothParameters
 from cha_core.physics.potential import StepProblem, element_hessians, incremental_potential
@@ -105,6 +110,9 @@ class SolverConfig:
     linear_solver: "cholmod" (sparse Cholesky by CHOLMOD via cholespy), "superlu" (scipy's
         SuperLU in symmetric mode) or "auto" (cholmod when cholespy is installed, else superlu).
         Both give the same Newton step; they differ in time and memory (fill).
+    friction_coefficient: Coulomb μ of the cloth on the body (0: frictionless, exactly the solve
+        without the friction term); friction_velocity: ε_v m/s, the slip speed below which
+        friction holds (static) instead of sliding (cha_core.physics.coulomb).
     """
 
     method: str = "newton"
@@ -123,6 +131,8 @@ class SolverConfig:
     hessian: str = "exact_if_definite"
     terms: EnergyTerms = EnergyTerms()
     linear_solver: str = "auto"
+    friction_coefficient: float = DEFAULT_FRICTION_COEFFICIENT
+    friction_velocity: float = DEFAULT_FRICTION_VELOCITY
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -146,6 +156,9 @@ class SolverConfig:
             raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}")
         if self.linear_solver == "cholmod" and cholespy is None:
             raise ValueError("linear_solver='cholmod' needs the cholespy package (pip install cholespy)")
+        if not (0.0 <= self.friction_coefficient < np.inf) or not (0.0 < self.friction_velocity < np.inf):
+            raise ValueError(f"friction_coefficient must be finite and >= 0 and friction_velocity finite and > 0, "
+                             f"got {self.friction_coefficient}, {self.friction_velocity}")
         if not isinstance(self.terms, EnergyTerms):
             raise ValueError(f"terms must be an EnergyTerms, got {type(self.terms).__name__}")
         self.terms.validate()
@@ -244,7 +257,8 @@ class ClothSolver:
         started = time.perf_counter()
         config = self.config
         bodies = self.body_stages(state.body_vertices, body_vertices_next)
-        problem, x, contact = self.prepare(state, bodies[0], body_faces, dt, layers, initial_guess)
+        problem, x, contact = self.prepare(state, body_vertices_next, body_faces, dt, layers, initial_guess,
+                                           start_body=bodies[0])
         self._factorisations = [0, 0]
         minimise = self._newton if config.method == "newton" else self._lbfgs
         stage_iterations = stage_failures = 0
@@ -253,8 +267,7 @@ class ClothSolver:
             stage_iterations, stage_failures = stage_iterations + used, stage_failures + failed
             contact = body_contacts(x[0].detach().double().numpy(), body, body_faces,
                                     contact.face if config.correspondence == "previous" else None)
-            problem.contact_points = torch.as_tensor(contact.point, dtype=config.dtype)[None]
-            problem.contact_normals = torch.as_tensor(contact.normal, dtype=config.dtype)[None]
+            problem.relinearise(contact, x, body_faces)
         x, iterations, converged, failures, rounds, contact = self.contact_rounds(
             lambda start, tolerance: minimise(start, problem, tolerance), x, [problem],
             body_vertices_next, body_faces, [contact])
@@ -289,10 +302,11 @@ class ClothSolver:
         return [body + (k / count) * (body_next - body) for k in range(1, count)] + [body_next]
 
     def prepare(self, state: ClothState, body_vertices_next: np.ndarray, body_faces: np.ndarray, dt: float,
-                layers: Sequence[LayerTerm] = (), initial_guess: torch.Tensor | None = None
-                ) -> tuple[StepProblem, torch.Tensor, BodyContact]:
-        """The frame's StepProblem (contacts linearised at the start), the start x (1, V, 3) and
-        the body contacts there; checks the inputs as step() documents."""
+                layers: Sequence[LayerTerm] = (), initial_guess: torch.Tensor | None = None,
+                start_body: np.ndarray | None = None) -> tuple[StepProblem, torch.Tensor, BodyContact]:
+        """The frame's StepProblem (contacts linearised at the start on start_body, default
+        body_vertices_next; friction lagged at x_t on the state's body), the start x (1, V, 3)
+        and the body contacts there; checks the inputs as step() documents."""
         config, dtype = self.config, self.config.dtype
         if not np.isfinite(dt) or dt <= 0:
             raise ValueError(f"dt must be finite and > 0, got {dt}")
@@ -312,13 +326,22 @@ class ClothSolver:
             check_finite("initial_guess", initial_guess)
         use_previous = config.correspondence == "previous" and state.contact_faces is not None
         start = x_current[0] if initial_guess is None else initial_guess
-        contact = body_contacts(start.double().numpy(), body_vertices, body_faces,
-                                state.contact_faces if use_previous else None)
+        previous_body = None if state.body_vertices is None else np.asarray(state.body_vertices, np.float64)
+        if previous_body is not None and previous_body.shape != body_vertices.shape:
+            previous_body = None
+        contact = body_contacts(start.double().numpy(),
+                                body_vertices if start_body is None else np.asarray(start_body, np.float64),
+                                body_faces, state.contact_faces if use_previous else None)
         problem = StepProblem(self.topology, self.params, x_current, x_previous, self.masses,
                               torch.as_tensor(contact.point, dtype=dtype)[None],
                               torch.as_tensor(contact.normal, dtype=dtype)[None], float(dt),
                               config.collision_margin, config.collision_stiffness, config.gravity,
-                              config.terms, tuple(layers))
+                              config.terms, tuple(layers), config.friction_coefficient, config.friction_velocity,
+                              body_motion=None if previous_body is None else body_vertices - previous_body)
+        if problem.has_friction:
+            held = contact if previous_body is None else body_contacts(
+                x_current[0].double().numpy(), previous_body, body_faces, state.contact_faces if use_previous else None)
+            problem.friction = problem.lag_friction(held, x_current, body_faces)
         x = self._initial_guess(problem) if initial_guess is None else initial_guess.to(dtype)[None].clone()
         return problem, x, contact
 
@@ -356,9 +379,8 @@ class ClothSolver:
                     iterations, failures = iterations + used, failures + failed
                     contacts = relinearise()
                 break
-            for problem, contact in zip(problems, contacts):
-                problem.contact_points = torch.as_tensor(contact.point, dtype=problem.x_current.dtype)[None]
-                problem.contact_normals = torch.as_tensor(contact.normal, dtype=problem.x_current.dtype)[None]
+            for problem, contact, part in zip(problems, contacts, torch.split(x, counts, dim=1)):
+                problem.relinearise(contact, part, body_faces)
         return x, iterations, converged, failures, rounds, contacts
 
     def _initial_guess(self, problem: StepProblem) -> torch.Tensor:
@@ -420,7 +442,8 @@ class ClothSolver:
         return replace(problem, topology=self._topology64, params=self.params.to(torch.float64),
                        x_current=problem.x_current.double(), x_previous=problem.x_previous.double(),
                        masses=problem.masses.double(), contact_points=problem.contact_points.double(),
-                       contact_normals=problem.contact_normals.double())
+                       contact_normals=problem.contact_normals.double(),
+                       friction=None if problem.friction is None else problem.friction.to(torch.float64))
 
     def _lbfgs(self, x: torch.Tensor, problem: StepProblem, tolerance: float
                ) -> tuple[torch.Tensor, int, bool, int]:

@@ -9,19 +9,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-TERM_NAMES = ("inertia", "strain", "bending", "gravity", "collision", "separation")
+TERM_NAMES = ("inertia", "strain", "bending", "gravity", "collision", "friction", "separation")
 
 
 @dataclass(frozen=True)
 class EnergyTerms:
     """On/off switch per term: inertia (Eq. 15), strain (Eq. 16), bending (Eq. 10), gravity
-    (Eq. 11), collision with the body (Eq. 12), garment-garment separation (Eq. 20)."""
+    (Eq. 11), collision with the body (Eq. 12), lagged Coulomb friction against the body
+    (cha_core.physics.coulomb; it acts only with collision on, whose normal force it scales),
+    garment-garment separation (Eq. 20)."""
 
     inertia: bool = True
     strain: bool = True
     bending: bool = True
     gravity: bool = True
     collision: bool = True
+    friction: bool = True
     separation: bool = True
 
     def validate(self) -> None:
