@@ -24,7 +24,8 @@ STIFFNESS = 1e6
 MARGIN = 2e-3
 
 
-def friction_at(slips: torch.Tensor, weight: float = 0.6, threshold: float = 1e-3) -> tuple[LaggedFriction, torch.Tensor]:
+def friction_at(slips: torch.Tensor, weight: float = 0.6, threshold: float = 1e-3
+                ) -> tuple[LaggedFriction, torch.Tensor]:
     """A lag on V vertices with normals +z (basis = x, y axes up to sign) and x_current = 0, and
     the positions whose slips are the given (V, 2) planar vectors."""
     count = slips.shape[0]

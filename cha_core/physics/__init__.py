@@ -7,6 +7,7 @@ from cha_core.physics.bending import bending_energy, hinge_bending_energy, wrapp
 from cha_core.physics.checks import check_finite, check_positions
 from cha_core.physics.collision import (DEFAULT_COLLISION_MARGIN_M, DEFAULT_COLLISION_STIFFNESS,
                                         BodyContact, body_contacts, collision_energy, hinge_penalty)
+from cha_core.physics.coulomb import LaggedFriction, coulomb_friction_energy
 from cha_core.physics.friction import FrictionContact, friction_energy, tangential_slip
 from cha_core.physics.gravity import STANDARD_GRAVITY, gravity_energy
 from cha_core.physics.inertia import inertia_energy, predicted_positions
@@ -23,10 +24,10 @@ from cha_core.physics.topology import MASS_FLOOR_KG, ClothTopology, dihedral_ang
 
 __all__ = ["DEFAULT_COLLISION_MARGIN_M", "DEFAULT_COLLISION_STIFFNESS", "MASS_FLOOR_KG", "STANDARD_GRAVITY",
            "TERM_NAMES", "BodyContact", "ClothParameters", "ClothSolver", "ClothState", "ClothTopology",
-           "EnergyTerms", "FrictionContact", "LayerPair", "LayerTerm", "LayeredClothSolver", "LayeredStats",
-           "SolverConfig", "StepProblem", "StepStats", "bending_energy", "body_contacts", "check_finite",
-           "check_positions", "collision_energy", "deformation_gradient", "dihedral_angle", "friction_energy",
-           "gravity_energy", "green_strain", "hinge_bending_energy", "hinge_penalty", "incremental_potential",
-           "inertia_energy", "inner_correspondence", "normal_smoothness_energy", "predicted_positions",
-           "separation_energy", "strain_energy", "stvk_energy_density", "tangential_slip",
-           "triangle_strain_energy", "wrapped_angle_difference"]
+           "EnergyTerms", "FrictionContact", "LaggedFriction", "LayerPair", "LayerTerm", "LayeredClothSolver",
+           "LayeredStats", "SolverConfig", "StepProblem", "StepStats", "bending_energy", "body_contacts",
+           "check_finite", "check_positions", "collision_energy", "coulomb_friction_energy", "deformation_gradient",
+           "dihedral_angle", "friction_energy", "gravity_energy", "green_strain", "hinge_bending_energy",
+           "hinge_penalty", "incremental_potential", "inertia_energy", "inner_correspondence",
+           "normal_smoothness_energy", "predicted_positions", "separation_energy", "strain_energy",
+           "stvk_energy_density", "tangential_slip", "triangle_strain_energy", "wrapped_angle_difference"]
