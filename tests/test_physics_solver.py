@@ -175,12 +175,9 @@ def test_cholmod_and_superlu_agree_on_definiteness_and_the_newton_step(capfd):
 
 
 def test_cholmod_and_superlu_solves_take_the_same_path():
-    # frictionless: static friction's stiff springs (μλ 2/ε, ~200 M/Δt² per touching vertex) amplify
-    # the two factorisations' rounding until the factor-reuse decisions differ (both still converge)
     results = {}
     for backend in ("cholmod", "superlu"):
-        state, history, _, _ = drape(SolverConfig(tolerance=1e-6, linear_solver=backend, friction_coefficient=0.0),
-                                     frames=3, cells=6)
+        state, history, _, _ = drape(SolverConfig(tolerance=1e-6, linear_solver=backend), frames=3, cells=6)
         results[backend] = state, [(s.iterations, s.factorisations, s.projected_factorisations) for s in history]
     (cholmod, cholmod_counts), (superlu, superlu_counts) = results["cholmod"], results["superlu"]
     assert cholmod_counts == superlu_counts

@@ -55,27 +55,31 @@ class StepProblem:
         """Whether friction acts: its switch and collision (whose normal force it scales) on, μ > 0."""
         return self.terms.friction and self.terms.collision and self.friction_coefficient > 0
 
-    def lag_friction(self, contact: BodyContact, at: torch.Tensor, body_faces: np.ndarray) -> LaggedFriction:
-        """The friction lag of body contacts found at positions `at` (1, V, 3): λ the collision
-        hinge's normal force there, T from the contact normals, Δb the contact points' motion."""
+    def lag_friction(self, contact: BodyContact, at: torch.Tensor, body_faces: np.ndarray,
+                     planes: tuple[torch.Tensor, torch.Tensor] | None = None) -> LaggedFriction:
+        """The friction lag at positions `at` (1, V, 3): λ the collision hinge's normal force on the
+        tangent planes (points, normals (1, V, 3); default the contact's own) with vertices found
+        inside counted at the surface (λ ≤ 3kε²: a penetration's penalty is no equilibrium force),
+        T from those planes' normals, Δb the motion of the contact's body points."""
         dtype = self.x_current.dtype
-        points = torch.as_tensor(contact.point, dtype=dtype)[None]
-        normals = torch.as_tensor(contact.normal, dtype=dtype)[None]
-        force = hinge_force(((at.detach().to(dtype) - points) * normals).sum(-1), self.collision_margin,
-                            self.collision_stiffness)
+        points, normals = planes or (torch.as_tensor(contact.point, dtype=dtype)[None],
+                                     torch.as_tensor(contact.normal, dtype=dtype)[None])
+        distance = ((at.detach().to(dtype) - points) * normals).sum(-1).clamp(min=0.0)
+        force = hinge_force(distance, self.collision_margin, self.collision_stiffness)
         motion = (np.zeros_like(contact.point) if self.body_motion is None
                   else contact.displacement(self.body_motion, body_faces))
         return lagged_friction(force, normals, torch.as_tensor(motion, dtype=dtype)[None],
                                self.friction_coefficient, self.friction_velocity, self.dt)
 
     def relinearise(self, contact: BodyContact, at: torch.Tensor, body_faces: np.ndarray) -> None:
-        """Take the tangent planes of body contacts found at `at` (1, V, 3) and, with friction,
-        lag the friction there."""
+        """Take the tangent planes of body contacts found at `at` (1, V, 3), the solution of the
+        minimisation on the current planes; with friction, first lag it at `at` on the current
+        planes, whose normal forces there are the ones that solution is in equilibrium with."""
+        if self.has_friction:
+            self.friction = self.lag_friction(contact, at, body_faces, (self.contact_points, self.contact_normals))
         dtype = self.x_current.dtype
         self.contact_points = torch.as_tensor(contact.point, dtype=dtype)[None]
         self.contact_normals = torch.as_tensor(contact.normal, dtype=dtype)[None]
-        if self.has_friction:
-            self.friction = self.lag_friction(contact, at, body_faces)
 
 
 def incremental_potential(x: torch.Tensor, problem: StepProblem) -> torch.Tensor:
