@@ -8,6 +8,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "hps": ("cha_bench.hps", "image-based HPS: MPJPE (raw, Procrustes), PCK, yaw error, ms per frame"),
     "cloth": ("cha_bench.cloth", "cloth stage: segmentation mIoU/mAcc per keyframe count; recovery and L x K edge collapse vs quadric"),
     "physics": ("cha_bench.physics.bench", "cloth solver sweep vs the reference and newton: eps_g, eps_c, ms/frame"),
+    "friction": ("cha_bench.friction", "reference solver drift from the skinned garment with and without Coulomb friction"),
     "effects": ("cha_bench.effects", "scene effects planner: time saved and error per effect"),
     "live-effects": ("cha_bench.live_effects", "effects planner in the live network path: skips, ms, error vs always simulating"),
     "dynamics": ("cha_bench.dynamics.bench", "cloth dynamics network vs baselines: Table I/VI, generalisation, speed, Pareto"),
