@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cha_bench.dynamics.bench import FIRST_HELD_OUT_SEED, BenchConfig, outfit_case, reference_rollout
+from cha_core.physics.coulomb import SKIN_FRICTION_COEFFICIENT
 from cha_core.dynamics.sequences import HELD_OUT_CLIPS
 
 
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clip", default=None, help="motion clip (default: the first held-out clip installed)")
     parser.add_argument("--frames", type=int, default=20, help="clip frames simulated")
     parser.add_argument("--vertices", type=int, default=400, help="vertex budget per garment")
-    parser.add_argument("--mu", default="0,0.3", help="friction coefficients, comma separated")
+    parser.add_argument("--mu", default=f"0,{SKIN_FRICTION_COEFFICIENT:g}", help="friction coefficients, comma separated")
     parser.add_argument("--out", default="out/bench", help="output folder for friction.png")
     args = parser.parse_args(argv)
     clip = args.clip or next(name for name in HELD_OUT_CLIPS if name in list_clips())

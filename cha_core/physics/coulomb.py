@@ -27,8 +27,12 @@ import torch
 from cha_core.physics.checks import check_finite, check_positions
 from cha_core.physics.smoothness import safe_unit
 
-DEFAULT_FRICTION_COEFFICIENT = 0.3
-"""μ of cloth on skin."""
+SKIN_FRICTION_COEFFICIENT = 0.3
+"""μ of cloth on skin (`cha bench friction`'s friction row)."""
+DEFAULT_FRICTION_COEFFICIENT = 0.0
+"""The solver's default μ: off until the friction-on reference converges within the benches'
+Newton budget (measured: with μ = 0.3 at tol 1 m/s², 20 iterations per contact round, the
+residual stays at 1e4-4e5 m/s²; docs/physics.md)."""
 DEFAULT_FRICTION_VELOCITY = 1e-3
 """ε_v m/s: slower slip is held (static friction), faster slides (kinetic)."""
 SLIP_FLOOR = 1e-6
