@@ -22,12 +22,11 @@ from pathlib import Path
 
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo
-from visualization_msgs.msg import Marker
 
 from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator
 from cha_ros.conversions import (avatar_frame_to_msg, avatar_from_msg, body_params_from_msg, get_message,
                                  stamp_to_ns, viewer_camera)
-from cha_ros.marker import AvatarMarkerBuilder
+from cha_ros.marker import MarkerMirror
 from cha_ros.node_tools import (LATCHED, NEWEST_ONLY, REPO, Diagnostics, declare, declare_config, declare_torch_threads,
                                guarded, repo_path, run_node)
 
@@ -43,10 +42,7 @@ class DynamicsNode(Node):
         checkpoint = repo_path(declare(self, "checkpoint", str(Path(config.checkpoint).relative_to(REPO)),
                                        "dynamics network checkpoint (network solvers), relative to the repo"))
         config = replace(config, checkpoint=checkpoint)
-        self.marker_rate_hz = declare(self, "marker_rate_hz", 5.0,
-                                      "rate of the avatar_marker preview, Hz (0 = no marker)")
-        self.marker_max_triangles = declare(self, "marker_max_triangles", 6000,
-                                            "triangle budget of the marker preview (body + garments)")
+        self.marker = MarkerMirror(self)
         self.default_frame_id = declare(self, "frame_id", "world",
                                         "frame_id of the output when body_params carry none")
         declare_torch_threads(self)
@@ -56,12 +52,10 @@ class DynamicsNode(Node):
         except FileNotFoundError as error:
             self.get_logger().fatal(str(error))
             raise SystemExit(2) from error
-        self.marker_builder: AvatarMarkerBuilder | None = None
         self.received_frames = 0
         self.published_frames = 0
         self.missed_frames = 0
         self.restarts = 0
-        self.pending_marker = None
         self.camera_info: CameraInfo | None = None
         self.last_no_avatar_warning = -float("inf")
         self.last_behind_warning = -float("inf")
@@ -73,9 +67,6 @@ class DynamicsNode(Node):
                                  guarded(self.diagnostics, "body_params", self.on_body_params), NEWEST_ONLY)
         self.create_subscription(CameraInfo, "camera/camera_info",
                                  guarded(self.diagnostics, "camera_info", self.on_camera_info), NEWEST_ONLY)
-        if self.marker_rate_hz > 0:
-            self.marker_publisher = self.create_publisher(Marker, "avatar_marker", NEWEST_ONLY)
-            self.create_timer(1.0 / self.marker_rate_hz, self.publish_marker)
         self.get_logger().info(f"solver {config.solver}" + (f", checkpoint {config.checkpoint}"
                                                              if config.uses_network else ""))
         self.get_logger().info(READY_MESSAGE)
@@ -90,12 +81,11 @@ class DynamicsNode(Node):
         started = time.perf_counter()
         avatar = avatar_from_msg(msg)
         self.animator.set_avatar(avatar)
-        self.marker_builder = AvatarMarkerBuilder(avatar, self.marker_max_triangles)
-        self.pending_marker = None
+        triangles = self.marker.set_avatar(avatar)
         self.get_logger().info(
             f"avatar {avatar.avatar_id!r} v{avatar.version}: {len(avatar.body.vertices)} body vertices, garments "
             f"{[(g.name, len(g.mesh.vertices)) for g in avatar.garments]}, marker "
-            f"{self.marker_builder.triangle_count} triangles, ready in {time.perf_counter() - started:.2f} s")
+            f"{triangles} triangles, ready in {time.perf_counter() - started:.2f} s")
         self.diagnostics.ok("avatar received", avatar_id=avatar.avatar_id, avatar_version=avatar.version)
 
     def on_camera_info(self, msg: CameraInfo) -> None:
@@ -129,7 +119,7 @@ class DynamicsNode(Node):
         self.published_frames += 1
         self.missed_frames += frame.missed_frames
         self.restarts += int(frame.restarted)
-        self.pending_marker = (frame.body, frame.garments, msg.header.stamp, frame_id)
+        self.marker.offer(frame.body, frame.garments, msg.header.stamp, frame_id)
         self._report(1e3 * (time.perf_counter() - started))
 
     def _report(self, elapsed_ms: float) -> None:
@@ -149,13 +139,6 @@ class DynamicsNode(Node):
             self.diagnostics.warn(
                 f"falling behind: {elapsed_ms:.0f} ms per frame > {frame_ms:.0f} ms frame time; newest-only input "
                 f"drops frames ({self.missed_frames} missed so far, bridged by skinning)")
-
-    def publish_marker(self) -> None:
-        if self.pending_marker is None or self.marker_builder is None:
-            return
-        body, garments, stamp, frame_id = self.pending_marker
-        self.pending_marker = None
-        self.marker_publisher.publish(self.marker_builder.build(body, garments, stamp, frame_id))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -145,3 +145,39 @@ class AvatarMarkerBuilder:
                              f"avatar's {self._vertex_counts}")
         corners = triangle_soup(list(zip(vertices, self._faces)))
         return serialize_triangle_marker(corners, self._corner_rgba, stamp, frame_id)
+
+
+class MarkerMirror:
+    """A node's `avatar_marker` preview: the newest posed frame, decimated to a triangle budget and
+    published at `marker_rate_hz` (both declared here as parameters), not once per frame."""
+
+    def __init__(self, node):
+        from visualization_msgs.msg import Marker
+
+        from cha_ros.node_tools import NEWEST_ONLY, declare
+
+        self.rate_hz = declare(node, "marker_rate_hz", 5.0, "rate of the avatar_marker preview, Hz (0 = no marker)")
+        self.max_triangles = declare(node, "marker_max_triangles", 6000,
+                                     "triangle budget of the marker preview (body + garments)")
+        self.builder: AvatarMarkerBuilder | None = None
+        self._pending = None
+        if self.rate_hz > 0:
+            self._publisher = node.create_publisher(Marker, "avatar_marker", NEWEST_ONLY)
+            node.create_timer(1.0 / self.rate_hz, self.publish)
+
+    def set_avatar(self, avatar: Avatar) -> int:
+        """Start previewing a new avatar; returns the marker's triangle count."""
+        self.builder = AvatarMarkerBuilder(avatar, self.max_triangles)
+        self._pending = None
+        return self.builder.triangle_count
+
+    def offer(self, body: np.ndarray, garments: list[np.ndarray], stamp: Time, frame_id: str) -> None:
+        """The newest posed frame (replaces one not yet published)."""
+        self._pending = (body, garments, stamp, frame_id)
+
+    def publish(self) -> None:
+        if self._pending is None or self.builder is None:
+            return
+        body, garments, stamp, frame_id = self._pending
+        self._pending = None
+        self._publisher.publish(self.builder.build(body, garments, stamp, frame_id))

@@ -19,12 +19,11 @@ import sys
 import time
 
 from rclpy.node import Node
-from visualization_msgs.msg import Marker
 
 from cha_core.stream import CODEC_NAME, StreamDecoder, parse_header
 from cha_ros.conversions import avatar_frame_to_msg, avatar_from_msg, get_message, stamp_to_ns
-from cha_ros.marker import AvatarMarkerBuilder
-from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, guarded, run_node
+from cha_ros.marker import MarkerMirror
+from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, guarded, run_node
 from cha_ros.stream_sender import STREAM_QOS
 
 WAITING_FOR_AVATAR = "waiting for avatar"
@@ -35,13 +34,9 @@ SEQUENCE_MODULUS = 2**32
 class StreamReceiver(Node):
     def __init__(self, **node_options):
         super().__init__("stream_receiver", **node_options)
-        self.marker_rate_hz = declare(self, "marker_rate_hz", 5.0,
-                                      "rate of the avatar_marker preview, Hz (0 = no marker)")
-        self.marker_max_triangles = declare(self, "marker_max_triangles", 6000,
-                                            "triangle budget of the marker preview (body + garments)")
+        self.marker = MarkerMirror(self)
         self.diagnostics = Diagnostics(self)
         self.decoder: StreamDecoder | None = None
-        self.marker_builder: AvatarMarkerBuilder | None = None
         self.state = WAITING_FOR_AVATAR
         self.received_messages = 0
         self.rebuilt_frames = 0
@@ -50,16 +45,12 @@ class StreamReceiver(Node):
         self.last_resync_s: float | None = None
         self.unsynced_since: float | None = None
         self.last_sequence: int | None = None
-        self.pending_marker = None
         self.frame_publisher = self.create_publisher(get_message("cha_msgs/AvatarFrame"), "avatar_frame",
                                                      NEWEST_ONLY)
         self.create_subscription(get_message("cha_msgs/AvatarModel"), "avatar",
                                  guarded(self.diagnostics, "avatar", self.on_avatar), LATCHED)
         self.create_subscription(get_message("cha_msgs/AvatarStream"), "avatar_stream",
                                  guarded(self.diagnostics, "avatar_stream", self.on_stream), STREAM_QOS)
-        if self.marker_rate_hz > 0:
-            self.marker_publisher = self.create_publisher(Marker, "avatar_marker", NEWEST_ONLY)
-            self.create_timer(1.0 / self.marker_rate_hz, self.publish_marker)
         self.diagnostics.warn(WAITING_FOR_AVATAR)
 
     @property
@@ -92,8 +83,7 @@ class StreamReceiver(Node):
             return
         avatar = avatar_from_msg(msg)
         self.decoder = StreamDecoder(avatar)
-        self.marker_builder = AvatarMarkerBuilder(avatar, self.marker_max_triangles)
-        self.pending_marker = None
+        self.marker.set_avatar(avatar)
         self.get_logger().info(f"avatar {avatar.avatar_id!r} v{avatar.version}: waiting for a keyframe")
         self._set_state(StreamDecoder.WAITING)
 
@@ -130,19 +120,12 @@ class StreamReceiver(Node):
                                   [decode_ms], msg.header.stamp, msg.header.frame_id, effects)
         self.frame_publisher.publish(out)
         self.rebuilt_frames += 1
-        self.pending_marker = (frame.body, frame.garments, msg.header.stamp, msg.header.frame_id)
+        self.marker.offer(frame.body, frame.garments, msg.header.stamp, msg.header.frame_id)
         latency_ms = 1e-6 * (self.get_clock().now().nanoseconds - stamp_to_ns(msg.header.stamp))
         self.diagnostics.ok(StreamDecoder.SYNCED, state=self.state, frames=self.rebuilt_frames,
                             lost_frames=self.lost_frames, resyncs=self.resyncs,
                             last_resync_s="-" if self.last_resync_s is None else f"{self.last_resync_s:.2f}",
                             decode_ms=f"{decode_ms:.2f}", latency_ms=f"{latency_ms:.1f}")
-
-    def publish_marker(self) -> None:
-        if self.pending_marker is None or self.marker_builder is None:
-            return
-        body, garments, stamp, frame_id = self.pending_marker
-        self.pending_marker = None
-        self.marker_publisher.publish(self.marker_builder.build(body, garments, stamp, frame_id))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,6 +2,8 @@
 project generates)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from cha_ros.cli import dispatch
 
 TRAINERS: dict[str, tuple[str, str]] = {
@@ -13,3 +15,13 @@ TRAINERS: dict[str, tuple[str, str]] = {
 
 def main(argv: list[str]) -> int:
     return dispatch(TRAINERS, argv, "cha train NAME [options]")
+
+
+def resume_state(checkpoint: Path) -> dict | None:
+    """The training state saved in `checkpoint` to resume from, or None (and why) when it is missing."""
+    if not checkpoint.exists():
+        print(f"no checkpoint to resume at {checkpoint}")
+        return None
+    import torch
+
+    return torch.load(checkpoint, map_location="cpu", weights_only=False)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from cha_bench.dynamics.evaluate import evaluate_checkpoint
+from cha_ros.train_cli import resume_state
 from cha_core.config import config_from_dict
 from cha_core.dynamics.features import FeatureConfig
 from cha_core.dynamics.inference import Projection
@@ -84,12 +85,10 @@ def main(argv: list[str] | None = None) -> int:
                                   tuple(args.eval_clips.split(",")), args.reference_frames, not args.no_progress,
                                   args.tether_slack))
         return 0
-    state = None
-    if args.resume:
-        if not checkpoint.exists():
-            print(f"no checkpoint to resume at {checkpoint}")
-            return 2
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = resume_state(checkpoint) if args.resume else None
+    if args.resume and state is None:
+        return 2
+    if state is not None:
         recipe = recipe_from_dicts(state["recipe"])
         model_config = config_from_dict(ModelConfig, state["model_config"])
         feature_config = FeatureConfig(**state["feature_config"])

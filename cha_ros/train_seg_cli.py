@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cha_ros.train_cli import resume_state
 from cha_core.render import SEMANTIC_CLASSES
 from cha_core.separation.seg_dataset import load_seg_images, split_by_subject
 from cha_core.separation.seg_augment import AugmentConfig
@@ -47,12 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     checkpoint = Path(args.checkpoint) if args.checkpoint else out / "segmentation.pt"
     images = load_seg_images(args.data, progress=not args.no_progress)
-    state = None
-    if args.resume:
-        if not checkpoint.exists():
-            print(f"no checkpoint to resume at {checkpoint}")
-            return 2
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = resume_state(checkpoint) if args.resume else None
+    if args.resume and state is None:
+        return 2
+    if state is not None:
         model_config = SegmentationNetConfig(**state["model_config"])
         train_config = SegTrainConfig(**(state["train_config"] | {"steps": args.steps, "minutes": args.minutes}))
         augment_config = AugmentConfig(**{key: tuple(value) if isinstance(value, list) else value
