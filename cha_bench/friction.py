@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cha_bench.dynamics.bench import FIRST_HELD_OUT_SEED, BenchConfig, outfit_case, reference_rollout
+from cha_core.plotting import saved_figure
 from cha_core.physics.coulomb import SKIN_FRICTION_COEFFICIENT
 from cha_core.dynamics.sequences import HELD_OUT_CLIPS
 
@@ -34,23 +35,14 @@ def drift_per_frame(positions: np.ndarray, skinned: np.ndarray) -> tuple[np.ndar
 
 
 def plot(curves: dict[str, np.ndarray], dt: float, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axis = plt.subplots(figsize=(7, 4))
-    for label, values in curves.items():
-        axis.plot(np.arange(len(values)) * dt, values, label=label)
-    axis.set_xlabel("time (s)")
-    axis.set_ylabel("drift from the skinned garment (mm)")
-    axis.set_title(title, fontsize=9)
-    axis.grid(True, alpha=0.3)
-    axis.legend(fontsize=8)
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
+    with saved_figure(path, figsize=(7, 4), dpi=130) as (figure, axis):
+        for label, values in curves.items():
+            axis.plot(np.arange(len(values)) * dt, values, label=label)
+        axis.set_xlabel("time (s)")
+        axis.set_ylabel("drift from the skinned garment (mm)")
+        axis.set_title(title, fontsize=9)
+        axis.grid(True, alpha=0.3)
+        axis.legend(fontsize=8)
 
 
 def main(argv: list[str] | None = None) -> int:

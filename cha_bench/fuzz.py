@@ -29,6 +29,7 @@ from pathlib import Path
 import yaml
 
 from cha_bench.fuzz_messages import NODE_TOPICS, TOPIC_TYPES, node_messages
+from cha_core.plotting import saved_figure
 from cha_ros import launcher
 
 REPO = Path(__file__).resolve().parent.parent
@@ -280,23 +281,16 @@ def table(reports: list[NodeReport]) -> str:
 
 
 def plot(reports: list[NodeReport], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axes = plt.subplots(1, 2, figsize=(12, 4))
-    labels = [r.label for r in reports]
-    axes[0].bar(labels, [r.dropped for r in reports], label="dropped with a reason")
-    axes[0].bar(labels, [r.sent - r.dropped for r in reports], bottom=[r.dropped for r in reports], label="accepted")
-    axes[0].set(ylabel="messages", title="hostile messages per node")
-    axes[0].legend()
-    axes[1].bar(labels, [r.rss_after_mb - r.rss_before_mb for r in reports])
-    axes[1].set(ylabel="MB", title="RSS after - before the campaign")
-    for axis in axes:
-        axis.tick_params(axis="x", rotation=45)
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
+    with saved_figure(path, 1, 2, figsize=(12, 4), dpi=120) as (figure, axes):
+        labels = [r.label for r in reports]
+        axes[0].bar(labels, [r.dropped for r in reports], label="dropped with a reason")
+        axes[0].bar(labels, [r.sent - r.dropped for r in reports], bottom=[r.dropped for r in reports], label="accepted")
+        axes[0].set(ylabel="messages", title="hostile messages per node")
+        axes[0].legend()
+        axes[1].bar(labels, [r.rss_after_mb - r.rss_before_mb for r in reports])
+        axes[1].set(ylabel="MB", title="RSS after - before the campaign")
+        for axis in axes:
+            axis.tick_params(axis="x", rotation=45)
 
 
 def main(argv: list[str] | None = None) -> int:

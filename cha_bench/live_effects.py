@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cha_core.plotting import saved_figure
 from cha_core.effects.config import EFFECTS, EffectsConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -117,29 +118,21 @@ def print_table(runs: list[Run], reference: Run) -> list[dict]:
 
 
 def plot(runs: list[Run], rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, (time_axis, error_axis) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw=dict(width_ratios=[3, 2]))
-    for run in runs:
-        time_axis.plot(np.arange(1, len(run.cpu_ms) + 1), run.cpu_ms, label=run.name, linewidth=1)
-    time_axis.set_xlabel("frame")
-    time_axis.set_ylabel("CPU ms per frame (animate)")
-    time_axis.legend(fontsize=8)
-    names = [row["run"] for row in rows]
-    positions = np.arange(len(rows))
-    error_axis.barh(positions - 0.2, [row["error"] for row in rows], 0.4, label="all garments")
-    error_axis.barh(positions + 0.2, [row["view_error"] for row in rows], 0.4, label="garments in view")
-    error_axis.set_yticks(positions, names, fontsize=8)
-    error_axis.set_xlabel("mean vertex distance to always-simulate, mm")
-    error_axis.legend(fontsize=8)
-    figure.suptitle("effects planner in the live network path")
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    with saved_figure(path, 1, 2, figsize=(13, 4.5), gridspec_kw=dict(width_ratios=[3, 2])) as (figure, axes):
+        time_axis, error_axis = axes
+        for run in runs:
+            time_axis.plot(np.arange(1, len(run.cpu_ms) + 1), run.cpu_ms, label=run.name, linewidth=1)
+        time_axis.set_xlabel("frame")
+        time_axis.set_ylabel("CPU ms per frame (animate)")
+        time_axis.legend(fontsize=8)
+        names = [row["run"] for row in rows]
+        positions = np.arange(len(rows))
+        error_axis.barh(positions - 0.2, [row["error"] for row in rows], 0.4, label="all garments")
+        error_axis.barh(positions + 0.2, [row["view_error"] for row in rows], 0.4, label="garments in view")
+        error_axis.set_yticks(positions, names, fontsize=8)
+        error_axis.set_xlabel("mean vertex distance to always-simulate, mm")
+        error_axis.legend(fontsize=8)
+        figure.suptitle("effects planner in the live network path")
 
 
 def main(argv: list[str] | None = None) -> int:

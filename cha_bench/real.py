@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cha_core.plotting import saved_figure
 from cha_core.hps.mediapipe_backend import DEFAULT_VERTICAL_FOV_DEG
 from cha_core.hps.shape import ShapeConfig
 
@@ -187,9 +188,6 @@ def summarise(values: list[float]) -> tuple[float, float]:
 
 
 def run_real(args, anny) -> int:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from tqdm import tqdm
 
     from cha_core.avatar.body_avatar import make_body_avatar
@@ -270,25 +268,20 @@ def run_real(args, anny) -> int:
                                                                                            crop_left:crop_right]
                                             for i in columns], 1) for run in runs], 0)
     tile_height, tile_width = crop_bottom - crop_top, crop_right - crop_left
-    figure, axis = plt.subplots(figsize=(sheet.shape[1] / 100 + 1.5, sheet.shape[0] / 100 + 0.6))
-    axis.imshow(sheet)
-    axis.set_yticks([(row + 0.5) * tile_height for row in range(len(runs))], [run.name for run in runs])
-    axis.set_xticks([(col + 0.5) * tile_width for col in range(len(columns))], [f"frame {i}" for i in columns])
-    axis.set_title("avatar by part (orange body, red top, blue bottom) over the frame; white: chroma-key outline")
-    figure.tight_layout()
-    figure.savefig(out / "overlays.png", dpi=110)
-    plt.close(figure)
-    figure, axis = plt.subplots(figsize=(8, 3.5))
-    for run in runs:
-        axis.plot(run.silhouette, label=f"{run.name}: silhouette")
-        axis.plot(run.top, "--", label=f"{run.name}: top")
-    axis.set_xlabel("frame")
-    axis.set_ylabel("IoU")
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=7)
-    figure.tight_layout()
-    figure.savefig(out / "iou.png", dpi=110)
-    plt.close(figure)
+    with saved_figure(out / "overlays.png", figsize=(sheet.shape[1] / 100 + 1.5, sheet.shape[0] / 100 + 0.6)) \
+            as (_, axis):
+        axis.imshow(sheet)
+        axis.set_yticks([(row + 0.5) * tile_height for row in range(len(runs))], [run.name for run in runs])
+        axis.set_xticks([(col + 0.5) * tile_width for col in range(len(columns))], [f"frame {i}" for i in columns])
+        axis.set_title("avatar by part (orange body, red top, blue bottom) over the frame; white: chroma-key outline")
+    with saved_figure(out / "iou.png", figsize=(8, 3.5)) as (_, axis):
+        for run in runs:
+            axis.plot(run.silhouette, label=f"{run.name}: silhouette")
+            axis.plot(run.top, "--", label=f"{run.name}: top")
+        axis.set_xlabel("frame")
+        axis.set_ylabel("IoU")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7)
     print(f"wrote {out / 'overlays.png'} and {out / 'iou.png'}")
     return 0
 

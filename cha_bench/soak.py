@@ -22,8 +22,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from cha_bench.fuzz import rss_mb
-from cha_ros import launcher
 from cha_bench.latency import live_graph
+from cha_core.plotting import saved_figure
+from cha_ros import launcher
 
 REPO = Path(__file__).resolve().parent.parent
 GROWTH_LIMIT = 0.05
@@ -194,27 +195,20 @@ def window_table(samples: list[Sample]) -> str:
 
 
 def plot(samples: list[Sample], warmup_s: float, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-    times = [s.t_s for s in samples]
-    for name in samples[-1].rss_mb:
-        axes[0].plot(times, [s.rss_mb.get(name, float("nan")) for s in samples], label=name)
-    axes[0].axvline(warmup_s, color="grey", linestyle=":", label="end of warm-up")
-    axes[0].set(xlabel="s", ylabel="RSS MB", title="RSS per node")
-    axes[0].legend(fontsize=7)
-    rates, previous = [], Sample(0.0, {}, 0, 0)
-    for sample in samples:
-        frames_in = sample.frames_in - previous.frames_in
-        rates.append(100.0 * (1 - (sample.frames_out - previous.frames_out) / frames_in) if frames_in else float("nan"))
-        previous = sample
-    axes[1].plot(times, rates)
-    axes[1].set(xlabel="s", ylabel="% of camera frames without an avatar frame", title="drop rate per window")
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
+    with saved_figure(path, 1, 2, figsize=(13, 4.5), dpi=120) as (figure, axes):
+        times = [s.t_s for s in samples]
+        for name in samples[-1].rss_mb:
+            axes[0].plot(times, [s.rss_mb.get(name, float("nan")) for s in samples], label=name)
+        axes[0].axvline(warmup_s, color="grey", linestyle=":", label="end of warm-up")
+        axes[0].set(xlabel="s", ylabel="RSS MB", title="RSS per node")
+        axes[0].legend(fontsize=7)
+        rates, previous = [], Sample(0.0, {}, 0, 0)
+        for sample in samples:
+            frames_in = sample.frames_in - previous.frames_in
+            rates.append(100.0 * (1 - (sample.frames_out - previous.frames_out) / frames_in) if frames_in else float("nan"))
+            previous = sample
+        axes[1].plot(times, rates)
+        axes[1].set(xlabel="s", ylabel="% of camera frames without an avatar frame", title="drop rate per window")
 
 
 def main(argv: list[str] | None = None) -> int:
