@@ -67,3 +67,17 @@ def test_node_declares_its_config_and_a_parameter_file_overrides_it(ros_env, tmp
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_cha_params_lists_a_nodes_parameters_and_writes_a_parameter_file(ros_env, capsys):
+    import yaml
+
+    from cha_ros.params_cli import describe, main
+
+    rows = {name: (kind, value, description) for name, kind, value, description in describe("selection")}
+    assert rows["num_keyframes"] == ("int", 5, SelectorConfig.__dataclass_fields__["num_keyframes"].metadata["description"])
+    assert main(["selection", "--yaml"]) == 0
+    written = yaml.safe_load(capsys.readouterr().out)["/**"]["ros__parameters"]
+    assert written == {name: value for name, (_, value, _) in rows.items()}
+    with pytest.raises(ValueError, match="no node module"):
+        describe("no_such_stage")
