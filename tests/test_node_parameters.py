@@ -75,7 +75,8 @@ def test_cha_params_lists_a_nodes_parameters_and_writes_a_parameter_file(ros_env
     from cha_ros.params_cli import describe, main
 
     rows = {name: (kind, value, description) for name, kind, value, description in describe("selection")}
-    assert rows["num_keyframes"] == ("int", 5, SelectorConfig.__dataclass_fields__["num_keyframes"].metadata["description"])
+    description = SelectorConfig.__dataclass_fields__["num_keyframes"].metadata["description"]
+    assert rows["num_keyframes"] == ("int", 5, description)
     assert main(["selection", "--yaml"]) == 0
     written = yaml.safe_load(capsys.readouterr().out)["/**"]["ros__parameters"]
     assert written == {name: value for name, (_, value, _) in rows.items()}
