@@ -20,9 +20,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from cha_bench.common import REPO_ROOT
 from cha_bench.soak import LiveGraph, soak_graph
 
-REPO = Path(__file__).resolve().parent.parent
 STREAM_GOAL_S = 2.0
 FIRST_FRAME_TIMEOUT_S = 120.0
 BACK_TIMEOUT_S = 60.0
@@ -94,7 +94,7 @@ def table(reports: list[KillReport]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cha bench faults", description=__doc__.split("\n")[0])
     parser.add_argument("--nodes", nargs="*", default=list(KILL_ORDER), help="nodes to kill, in order")
-    parser.add_argument("--out", type=Path, default=REPO / "out/bench/faults")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench/faults")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     seconds = FIRST_FRAME_TIMEOUT_S + len(args.nodes) * (BACK_TIMEOUT_S + SETTLE_S)

@@ -28,16 +28,16 @@ from pathlib import Path
 
 import yaml
 
+from cha_bench.common import REPO_ROOT
 from cha_bench.fuzz_messages import NODE_TOPICS, TOPIC_TYPES, node_messages
 from cha_core.plotting import saved_figure
 from cha_ros import launcher
 
-REPO = Path(__file__).resolve().parent.parent
 GRAPHS = ("graph_demo.yaml", "graph_saved_avatar.yaml")
 VERDICT_S = 0.02
 HANG_S = 10.0
 START_TIMEOUT_S = 120.0
-PRELOAD_AVATAR = {"dynamics": REPO / "bags" / "demo_avatar.npz"}
+PRELOAD_AVATAR = {"dynamics": REPO_ROOT / "bags" / "demo_avatar.npz"}
 """Nodes that get an avatar before the campaign (as the avatar store gives the dynamics node
 one in the graph), so that hostile body parameters reach the animation."""
 
@@ -69,7 +69,7 @@ def graph_targets() -> dict[str, dict]:
     a node in both graphs with its parameters merged, e.g. avatar_store loads and saves)."""
     targets: dict[str, dict] = {}
     for graph_name in GRAPHS:
-        for node in yaml.safe_load((REPO / "config" / graph_name).read_text())["nodes"]:
+        for node in yaml.safe_load((REPO_ROOT / "config" / graph_name).read_text())["nodes"]:
             params = node.get("params") or {}
             label = f"hps ({params['backend']})" if node["name"] == "hps" else node["name"]
             if label not in NODE_TOPICS:
@@ -202,7 +202,7 @@ def drive(fuzzer: Fuzzer, label: str, count: int, seed: int, on_message=None) ->
 
 def start_node(spec: launcher.ProcessSpec, env: dict, log: Path) -> subprocess.Popen:
     with open(log, "a") as stream:
-        return subprocess.Popen(spec.argv, env=env, cwd=REPO, stdout=stream, stderr=subprocess.STDOUT,
+        return subprocess.Popen(spec.argv, env=env, cwd=REPO_ROOT, stdout=stream, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True)
 
 
@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--messages", type=int, default=10_000, help="hostile messages per node")
     parser.add_argument("--seed", type=int, default=14, help="hypothesis seed (fixed: reruns send the same messages)")
     parser.add_argument("--nodes", nargs="*", help="only these node labels (default: all)")
-    parser.add_argument("--out", type=Path, default=REPO / "out/bench/fuzz")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench/fuzz")
     args = parser.parse_args(argv)
     import rclpy
     from rclpy.context import Context

@@ -18,15 +18,14 @@ from cha_ros import launcher
 from cha_ros.latency import analyse_session
 
 def live_graph(seconds: float, out: Path) -> dict:
-    """The demo graph with its bag player turned into a looping, restamping live source."""
+    """The demo graph with its bag player turned into a looping, restamping live source: the nodes
+    `cha launch --bag bags/demo` starts (the bag's recorded body parameters replayed), all run."""
     graph = yaml.safe_load((REPO_ROOT / "config/graph_saved_avatar.yaml").read_text())
     nodes = []
     for node in graph["nodes"]:
-        if node["name"] == "hps" and node.get("when") == "camera":
+        if not launcher.node_runs(node.get("when", "always"), bag=True):
             continue
-        node = dict(node, params=dict(node.get("params") or {}))
-        if node.get("when") == "bag":
-            node["when"] = "always"
+        node = dict(node, when="always", params=dict(node.get("params") or {}))
         if node["name"] == "bag_player":
             node["params"].update(bag=str(REPO_ROOT / "bags/demo"), loop=True, restamp=True, publish_clock=False,
                                   duration_s=seconds)

@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cha_bench.common import REPO_ROOT
 from cha_core.plotting import saved_figure
 from cha_core.effects.config import EFFECTS, EffectsConfig
 
-REPO = Path(__file__).resolve().parents[1]
-AVATAR = REPO / "bags" / "demo_avatar.npz"
+AVATAR = REPO_ROOT / "bags" / "demo_avatar.npz"
 VIEW_MARGIN_PX = EffectsConfig().view_margin_px
 
 
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.frames < 3:
         parser.error("--frames must be >= 3")
-    os.environ.setdefault("ANNY_CACHE_DIR", str(REPO / ".cache" / "anny"))
+    os.environ.setdefault("ANNY_CACHE_DIR", str(REPO_ROOT / ".cache" / "anny"))
     import torch
 
     from cha_core.avatar import load_avatar

@@ -21,12 +21,12 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from cha_bench.common import REPO_ROOT
 from cha_bench.fuzz import rss_mb
 from cha_bench.latency import live_graph
 from cha_core.plotting import saved_figure
 from cha_ros import launcher
 
-REPO = Path(__file__).resolve().parent.parent
 GROWTH_LIMIT = 0.05
 QUEUE_KEYS = ("dropped", "missed_frames")
 
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minutes", type=float, default=10.0, help="duration of the live input")
     parser.add_argument("--every-s", type=float, default=10.0, help="sampling period")
     parser.add_argument("--warmup-s", type=float, default=60.0, help="RSS growth is measured from here")
-    parser.add_argument("--out", type=Path, default=REPO / "out/bench/soak")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench/soak")
     parser.add_argument("--samples", type=Path, help="report on the samples.json of an earlier run instead of running")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)

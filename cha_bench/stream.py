@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from cha_bench.common import REPO_ROOT
 from cha_core.stream import StreamConfig, StreamDecoder, StreamEncoder
 from cha_bench.stream_frames import DemoFrames, FPS, demo_frames_cached
 
-REPO = Path(__file__).resolve().parent.parent
 CHOICES: dict[str, dict] = {
     "default": {},
     "no basis (residual only)": {"basis_ratio": 0.0},
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--choices", help="comma-separated coding choices (default: all of CHOICES)")
     parser.add_argument("--hosts", action="store_true",
                         help="also run sender and receiver in two network namespaces (root; cha_bench.stream_hosts)")
-    parser.add_argument("--out", type=Path, default=REPO / "out/bench/stream")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench/stream")
     args, rest = parser.parse_known_args(argv)
     if args.hosts:
         from cha_bench import stream_hosts

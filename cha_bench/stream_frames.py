@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from cha_bench.common import REPO_ROOT as REPO
+from cha_bench.common import REPO_ROOT
 
 FPS = 30.0
 
@@ -24,8 +24,8 @@ class DemoFrames:
     stamps_ns: list[int]
 
 
-def demo_frames(solver: str = "network+global", bag: Path = REPO / "bags/demo",
-                avatar_path: Path = REPO / "bags/demo_avatar.npz", cache: Path | None = None) -> DemoFrames:
+def demo_frames(solver: str = "network+global", bag: Path = REPO_ROOT / "bags/demo",
+                avatar_path: Path = REPO_ROOT / "bags/demo_avatar.npz", cache: Path | None = None) -> DemoFrames:
     """The demo avatar animated through the bag's /recorded/body_params (the dynamics node's settings:
     camera frame, y down). With `cache` (an .npz) the frames are read from it when it exists, else
     computed and written to it."""

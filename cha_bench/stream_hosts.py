@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
+from cha_bench.common import REPO_ROOT
+
 ADDRESSES = ("10.203.0.1", "10.203.0.2")
 TX = ["-r", "__ns:=/tx", "-r", "avatar_stream:=/avatar_stream"]
 RX = ["-r", "__ns:=/rx", "-r", "avatar_stream:=/avatar_stream"]
@@ -158,13 +159,13 @@ def _host_env(out: Path, own: str, peer: str, domain: int) -> dict[str, str]:
     # one BLAS thread: the codec's small dense products took 15-30x longer with OpenBLAS threads
     # spinning on two loaded cores
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", OPENBLAS_NUM_THREADS="1",
-               FASTRTPS_DEFAULT_PROFILES_FILE=str(profile), PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+               FASTRTPS_DEFAULT_PROFILES_FILE=str(profile), PYTHONPATH=str(REPO_ROOT), PYTHONUNBUFFERED="1")
     env.pop("ROS_STATIC_PEERS", None)
     return env
 
 
 def _start(namespace: str, env: dict, argv: list[str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen(["ip", "netns", "exec", namespace, sys.executable, *argv], env=env, cwd=REPO,
+    return subprocess.Popen(["ip", "netns", "exec", namespace, sys.executable, *argv], env=env, cwd=REPO_ROOT,
                             stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -260,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phase-s", type=float, default=10.0, help="duration of each loss phase, s")
     parser.add_argument("--cut-s", type=float, default=2.0, help="link cut after the phases, s")
     parser.add_argument("--recovery-s", type=float, default=8.0, help="phase after the cut (first loss), s")
-    parser.add_argument("--out", type=Path, default=REPO / "out/bench/stream")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench/stream")
     args = parser.parse_args(argv)
     if args.role == "feeder":
         return feed(args.out, args.log, args.seconds)
@@ -289,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         domain = 100 + tag % 100
         tx_env = _host_env(args.out, ADDRESSES[0], ADDRESSES[1], domain)
         rx_env = _host_env(args.out, ADDRESSES[1], ADDRESSES[0], domain)
-        avatar = ["-p", f"load:={REPO / 'bags/demo_avatar.npz'}"]
+        avatar = ["-p", f"load:={REPO_ROOT / 'bags/demo_avatar.npz'}"]
         processes += [
             _start(namespaces[1], rx_env, ["-m", "cha_ros.avatar_store", "--ros-args", *avatar, *RX],
                    args.out / "rx_avatar_store.log"),

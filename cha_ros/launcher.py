@@ -286,6 +286,14 @@ def recorded_body_topics(bag: str) -> list[str]:
     return sorted(topic for topic, (type_name, _) in BagReader(bag).topics().items() if type_name == BODY_PARAMS_TYPE)
 
 
+def node_runs(when: str, bag: bool, recorded_body: bool = True) -> bool:
+    """Whether a node with this `when` runs in a graph launched with (bag) or without a bag;
+    recorded_body: the bag has recorded body parameters."""
+    replayed = bag and recorded_body
+    return {"always": True, "bag": bag, "camera": not bag, "recorded_body": replayed,
+            "estimated_body": not replayed}[when]
+
+
 def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = None,
                 namespace: str = "", overrides: list[str] = (),
                 python: str = sys.executable, config_dir: Path = CONFIG_DIR,
@@ -317,9 +325,7 @@ def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = 
         when = node.get("when", "always")
         if when not in WHEN_VALUES:
             raise ValueError(f"node {node['name']}: when must be one of {WHEN_VALUES}, got {when!r}")
-        replayed = bool(bag) and recorded_body
-        if (when == "bag" and not bag) or (when == "camera" and bag) or (when == "recorded_body" and not replayed) \
-                or (when == "estimated_body" and replayed):
+        if not node_runs(when, bool(bag), recorded_body):
             continue
         argv = [python, "-m", node["module"], "--ros-args", "-r", f"__node:={node['name']}"]
         node_namespace = _join_namespace(namespace, node.get("namespace", ""))
