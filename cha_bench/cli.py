@@ -12,6 +12,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "effects": ("cha_bench.effects", "scene effects planner: time saved and error per effect"),
     "live-effects": ("cha_bench.live_effects", "effects planner in the live network path: skips, ms, error vs always simulating"),
     "dynamics": ("cha_bench.dynamics.bench", "cloth dynamics network vs baselines: Table I/VI, generalisation, speed, Pareto"),
+    "tiers": ("cha_bench.tiers", "live quality tiers: ms per frame against eps_g/eps_e/strain vs the best tier"),
     "latency": ("cha_bench.latency", "graph latency at 30 Hz live input: per stage mean/p95, drops, serialization"),
     "recon": ("cha_bench.recon.bench", "canonical reconstruction: P2S/Chamfer/normal vs N frames, fusion, grid; s/subject"),
     "fuzz": ("cha_bench.fuzz", "hostile messages to every node (own process): dropped, crashes, hangs, RSS"),

@@ -150,13 +150,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from cha_core.avatar import load_avatar
     from cha_core.dynamics.runtime import AnimatorConfig, load_dynamics
+    from cha_core.dynamics.tiers import DeadlineConfig
     from cha_core.motion.library import load_clip
 
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     avatar = load_avatar(AVATAR)
     clip = load_clip(args.clip)
     frames = min(args.frames, clip.frame_count)
-    base = AnimatorConfig(solver=args.solver, up=(0.0, 1.0, 0.0))
+    base = AnimatorConfig(solver=args.solver, up=(0.0, 1.0, 0.0), deadline=DeadlineConfig(enabled=False))
     dynamics = load_dynamics(base.checkpoint, base.garment_threads)
     print(f"{avatar.avatar_id}: " + ", ".join(f"{g.name} {len(g.mesh.vertices)} vertices" for g in avatar.garments)
           + f"; {args.clip}, {frames} frames at 30 fps; solver {args.solver}; checkpoint {base.checkpoint}")

@@ -31,6 +31,7 @@ def demo_frames(solver: str = "network+global", bag: Path = REPO_ROOT / "bags/de
     computed and written to it."""
     from cha_core.avatar import load_avatar
     from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator
+    from cha_core.dynamics.tiers import DeadlineConfig
     from cha_core.stream.codec import params_from_pose, pose_vector
     from cha_ros.bag import BagReader
     from cha_ros.conversions import body_params_from_msg, stamp_to_ns
@@ -42,7 +43,8 @@ def demo_frames(solver: str = "network+global", bag: Path = REPO_ROOT / "bags/de
         params = [params_from_pose(rotations, transl) for rotations, transl in zip(data["rotations"], data["transl"])]
         return DemoFrames(avatar, params, list(data["bodies"]), [np.split(g, counts) for g in data["garments"]],
                           data["stamps_ns"].tolist())
-    animator = GarmentAnimator(AnimatorConfig(solver=solver, up=(0.0, -1.0, 0.0)))
+    animator = GarmentAnimator(AnimatorConfig(solver=solver, up=(0.0, -1.0, 0.0),
+                                              deadline=DeadlineConfig(enabled=False)))
     animator.set_avatar(avatar)
     messages = [BagReader.deserialize(type_name, raw)
                 for _, type_name, _, raw in BagReader(bag).messages(["/recorded/body_params"])]

@@ -191,10 +191,12 @@ def test_the_dynamics_network_animates_a_swapped_garment(bodies):
     from cha_core.body.smplx_layout import SmplxParams
     from cha_core.dynamics.inference import DEFAULT_CHECKPOINT
     from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator
+    from cha_core.dynamics.tiers import DeadlineConfig
 
     small, large = bodies
     avatar = swap_garment(small, "tshirt", large)
-    animator = GarmentAnimator(AnimatorConfig(solver="network", checkpoint=str(DEFAULT_CHECKPOINT)))
+    animator = GarmentAnimator(AnimatorConfig(solver="network", checkpoint=str(DEFAULT_CHECKPOINT),
+                                              deadline=DeadlineConfig(enabled=False)))
     assert animator.set_avatar(avatar)
     inside = []
     for index in range(30):

@@ -100,6 +100,7 @@ def _walk(index: int) -> SmplxParams:
 
 def _node(context, executor, **parameters) -> DynamicsNode:
     parameters.setdefault("up", [0.0, 1.0, 0.0])  # the test bodies stand y up
+    parameters.setdefault("preview_body_avatar", "none")
     node = DynamicsNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()])
     executor.add_node(node)
     return node
@@ -111,7 +112,8 @@ def test_network_garments_from_the_latched_avatar_with_dropped_frames(rclpy_cont
     executor.add_node(store)
     executor.spin_once(timeout_sec=0.3)
     probe = Probe(rclpy_context, executor)
-    node = _node(rclpy_context, executor, solver="network+global", checkpoint=str(checkpoint), marker_rate_hz=20.0)
+    node = _node(rclpy_context, executor, solver="network+global", checkpoint=str(checkpoint), marker_rate_hz=20.0,
+                 **{"deadline.fixed_tier": "full+global"})
     assert spin_until(executor, lambda: node.avatar_key is not None, timeout=30.0), "no latched avatar"
     assert spin_until(executor, lambda: probe.params.get_subscription_count() > 0)
     avatar = load_avatar(DEMO_AVATAR)
@@ -128,6 +130,7 @@ def test_network_garments_from_the_latched_avatar_with_dropped_frames(rclpy_cont
         assert all(np.all(np.isfinite(g)) for g in garments)
         assert list(frame.stage_names)[:2] == ["posing", "dynamics"] and len(frame.stage_ms) == len(frame.stage_names)
         assert frame.effects[0] == "solver: network+global"
+    assert all(f.effects[1].startswith("tier: full+global (1 of the vertices simulated") for f in probe.frames[1:])
     later = probe.frames[2]
     assert list(later.stage_names) == ["posing", "dynamics", "network", "global_opt"] and min(later.stage_ms) > 0
     assert any(line.startswith("tshirt: simulate") for line in later.effects)
@@ -173,6 +176,31 @@ def test_frames_before_the_avatar_and_bad_input_are_dropped(rclpy_context, execu
     assert spin_until(executor, lambda: any("bone_parents has 3 values" in m for _, m in probe.diagnostics))
     assert node.avatar_key == ("driver-test", 1), "a broken avatar must not replace the good one"
     assert probe.send(executor, _walk(4), 5)
+
+
+def test_the_body_streams_before_the_avatar_exists_then_the_avatar_takes_over(rclpy_context, executor,
+                                                                              clothed_avatar):
+    probe = Probe(rclpy_context, executor, avatar_topic=True)
+    previews = []
+    probe.node.create_subscription(AvatarModel, "preview_avatar", previews.append, LATCHED)
+    node = _node(rclpy_context, executor, solver="skinning", preview_body_avatar=str(DEMO_AVATAR))
+    assert spin_until(executor, lambda: previews and node.preview is not None), "no preview model latched"
+    preview = previews[-1]
+    assert preview.avatar_id == "preview:demo_subject" and not preview.garments
+    assert spin_until(executor, lambda: probe.params.get_subscription_count() > 0)
+    assert probe.send(executor, _walk(0), 1), "no preview frame before the avatar"
+    first = probe.frames[-1]
+    body, garments = avatar_frame_vertices(first)
+    assert first.avatar_id == preview.avatar_id and garments == []
+    assert body.shape == (len(preview.body.vertices) // 3, 3) and np.all(np.isfinite(body))
+    assert abs(float(body[:, 2].mean()) - 2.0) < 0.3  # posed at the frame's translation (z = 2 m)
+    assert node.published_frames == 0 and node.preview_frames == 1
+    probe.avatar.publish(avatar_to_msg(clothed_avatar))
+    assert spin_until(executor, lambda: node.avatar_key is not None)
+    assert probe.send(executor, _walk(1), 2)
+    frame = probe.frames[-1]
+    assert frame.avatar_id == "driver-test" and len(avatar_frame_vertices(frame)[1]) == 1
+    assert node.published_frames == 1 and node.preview_frames == 1
 
 
 def test_a_new_avatar_version_replaces_the_state(rclpy_context, executor, clothed_avatar):

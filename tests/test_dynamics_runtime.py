@@ -14,6 +14,7 @@ from cha_core.drive.poser import AvatarPoser
 from cha_core.config import config_from_dict, flat_settings
 from cha_core.dynamics import ClothDynamics, ClothDynamicsNet, FeatureConfig, LevelConfig, ModelConfig
 from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator, load_dynamics, rotation_to_y_up
+from cha_core.dynamics.tiers import DeadlineConfig
 from cha_core.effects import EffectsConfig
 from cha_core.garments.geometry import SurfaceQuery
 from cha_core.physics.collision import DEFAULT_COLLISION_MARGIN_M
@@ -52,6 +53,7 @@ def walk(index: float) -> SmplxParams:
 def animator(avatar, solver: str = "network+global", **settings) -> GarmentAnimator:
     needs_network = solver.startswith("network")
     settings.setdefault("up", (0.0, 1.0, 0.0))  # walk() moves the body in a y-up frame
+    settings.setdefault("deadline", DeadlineConfig(enabled=False))  # the best tier on every frame
     result = GarmentAnimator(AnimatorConfig(solver=solver, **settings), tiny_dynamics() if needs_network else None)
     assert result.set_avatar(avatar)
     return result
@@ -224,7 +226,8 @@ def test_the_network_sees_an_upright_body_whatever_the_input_frame(avatar, one_t
         dynamics = RecordingDynamics.from_model(tiny.model, tiny.feature_config)
         dynamics.head, dynamics.foot = int(np.argmax(avatar.body.vertices[:, 1])), int(np.argmin(avatar.body.vertices[:, 1]))
         dynamics.head_above_feet = []
-        animator_ = GarmentAnimator(AnimatorConfig(solver="network+global", up=up), dynamics)
+        animator_ = GarmentAnimator(AnimatorConfig(solver="network+global", up=up, deadline=DeadlineConfig(enabled=False)),
+                                    dynamics)
         animator_.set_avatar(avatar)
         frames = []
         for index in range(4):

@@ -56,6 +56,7 @@ from cha_core.config import setting
 from cha_core.drive.poser import AvatarPoser
 from cha_core.dynamics.global_opt import GlobalOptConfig, GlobalOptimizer
 from cha_core.dynamics.inference import DEFAULT_CHECKPOINT, ClothDynamics
+from cha_core.dynamics.tiers import DeadlineConfig, DeadlineController, VertexSubset
 from cha_core.effects.analysis import analyze_avatar, body_motion, layer_gaps, max_vertex_speed
 from cha_core.effects.cheap import cheap_path_deviation, project_out_of_body
 from cha_core.effects.config import EFFECTS, EffectsConfig
@@ -107,6 +108,8 @@ class AnimatorConfig:
     effects: EffectsConfig = setting(factory=EffectsConfig, description="the effects planner's settings")
     global_opt: GlobalOptConfig = setting(factory=GlobalOptConfig, description="the per-frame global "
                                                                                 "optimisation's settings")
+    deadline: DeadlineConfig = setting(factory=DeadlineConfig, description="network solvers: the quality tiers "
+                                                                          "and the deadline controller")
     reference: SolverConfig = setting(factory=lambda: SolverConfig(max_iterations=20), ros=False,
                                       description="ClothSolver settings of the reference solver (its budget: "
                                                   "the planner's)")
@@ -134,6 +137,7 @@ class AnimatorConfig:
             raise ValueError(f"garment_threads must be >= 1, got {self.garment_threads}")
         rotation_to_y_up(self.up)
         self.global_opt.validate()
+        self.deadline.validate()
         self.effects.validate()
         self.reference.validate()
 
@@ -146,10 +150,11 @@ class AnimatorConfig:
 class AnimatedFrame:
     """One animated frame in the input frame: body (N, 3) and garments [(V_g, 3)] float32 m
     (avatar order); stage_ms {stage: ms} in order of first use (posing; network: the network
-    steps; global_opt; dynamics: everything else: planner, cheap paths, reference solver); effects: the planner's decisions and the
-    animator's notes; missed_frames: frame times skipped before this frame (0 = consecutive);
+    steps; global_opt; dynamics: everything else: planner, cheap paths, reference solver);
+    effects: the planner's decisions and the animator's notes; missed_frames: frame times skipped before this frame (0 = consecutive);
     restarted: the garments restarted from the skinned pose; plan_changed: the effect decisions
-    differ from the previous frame's (worth logging)."""
+    or the tier differ from the previous frame's (worth logging); tier: the quality tier the network
+    ran at (cha_core.dynamics.tiers; None: the network did not run this frame)."""
 
     body: np.ndarray
     garments: list[np.ndarray]
@@ -158,6 +163,7 @@ class AnimatedFrame:
     missed_frames: int = 0
     restarted: bool = False
     plan_changed: bool = False
+    tier: str | None = None
 
 
 @dataclass
@@ -207,6 +213,10 @@ class GarmentAnimator:
         self._rotation = rotation_to_y_up(config.up).astype(np.float32)
         self.avatar: Avatar | None = None
         self._last_signature: tuple | None = None
+        self.deadline = DeadlineController(config.deadline, config.frame_time_s)
+        self.extra_frame_ms = 0.0
+        """ms the caller spends per frame around animate() (message conversion, publishing): counted
+        with animate()'s own time against the deadline."""
 
     # --- avatar -------------------------------------------------------------------------------
     @property
@@ -227,15 +237,23 @@ class GarmentAnimator:
         stepper = (PlannedStepper(avatar.garments, avatar.body.faces, analysis, self.config.effects,
                                   self.config.reference, self.config.frame_time_s)
                    if self.config.solver == "reference" and avatar.garments else None)
-        states = {}
+        fractions = self.config.deadline.tier_fractions
+        subsets: dict[str, dict[float, VertexSubset]] = {}
+        tier_states: dict[float, dict] = {fraction: {} for fraction in fractions}
         if self.config.uses_network:  # canonical pose (y up); the first frame sets the posed state
             for garment in avatar.garments:
                 rest = garment.mesh.vertices
-                states[garment.name] = self.dynamics.start(rest, garment.material(), rest, avatar.body.vertices,
-                                                           avatar.body.faces, self.config.frame_time_s)
+                subsets[garment.name] = VertexSubset.nested(rest, fractions)
+                for fraction, subset in subsets[garment.name].items():
+                    simulated = rest[subset.rows]
+                    tier_states[fraction][garment.name] = self.dynamics.start(
+                        simulated, garment.material(), simulated, avatar.body.vertices, avatar.body.faces,
+                        self.config.frame_time_s)
         self.avatar, self._poser, self._analysis = avatar, poser, analysis
         self._names = [garment.name for garment in avatar.garments]
-        self._optimizer, self._stepper, self._states = optimizer, stepper, states
+        self._optimizer, self._stepper = optimizer, stepper
+        self._subsets, self._tier_states = subsets, tier_states
+        self._fraction = self.deadline.tier.simulated_fraction
         self._faces = {garment.name: garment.mesh.faces for garment in avatar.garments}
         self._ms_per_vertex = {separated: deque(maxlen=COST_FRAMES) for separated in (False, True)}
         self._savings = {effect: EffectSavings() for effect in EFFECTS}
@@ -246,6 +264,22 @@ class GarmentAnimator:
     def effect_savings(self) -> dict[str, EffectSavings]:
         """{effect: EffectSavings} since the current avatar was set (a copy)."""
         return {effect: replace(savings) for effect, savings in self._savings.items()}
+
+    @property
+    def _states(self) -> dict:
+        """{name: GarmentState} of the network at the current tier's vertex subsets."""
+        return self._tier_states.get(self._fraction, {})
+
+    def _use_tier(self) -> None:
+        """Switch the network states to the controller's tier (from the full garments' history)."""
+        fraction = self.deadline.tier.simulated_fraction
+        if fraction == self._fraction:
+            return
+        self._fraction = fraction
+        for name, state in self._states.items():
+            state.cache = None  # its KNN graphs are from the last time this tier ran
+            if self._history.get(name) and self._bodies:
+                self._set_network_state(name, self._bodies[-1])
 
     def reset(self) -> None:
         """Forget the motion: the next frame restarts every garment from its skinned pose."""
@@ -272,6 +306,8 @@ class GarmentAnimator:
         if not np.isfinite(stamp_s):
             raise ValueError(f"stamp must be finite, got {stamp_s}")
         timer = _Timer()
+        if self.config.uses_network:
+            self._use_tier()
         body, skinned_list = self._poser.pose(params)
         timer.lap("posing")
         skinned = {name: self._to_sim(x) for name, x in zip(self._names, skinned_list)}
@@ -306,13 +342,19 @@ class GarmentAnimator:
         self._stamp = stamp_s
         self._skinned = skinned
         self._bodies = (self._bodies + [body_sim])[-2:]
-        signature = None if plan is None else plan.signature()
+        tier = self.deadline.tier.name if "network" in timer.ms else None
+        if tier is not None:
+            effects.insert(1, f"tier: {tier} ({self._fraction:g} of the vertices simulated, budget "
+                              f"{self.deadline.budget_ms:.0f} ms{'' if self.deadline.controlled else ', fixed'})")
+        signature = None if plan is None else (plan.signature(), tier)
         changed = signature != self._last_signature
         self._last_signature = signature
         garments = [self._from_sim(positions[name]) for name in self._names]
         timer.lap("dynamics")
+        if tier is not None:
+            self.deadline.observe(sum(timer.ms.values()) + self.extra_frame_ms)
         return AnimatedFrame(body, garments, timer.ms, effects, missed, restart and self.config.solver != "skinning",
-                             changed)
+                             changed, tier)
 
     def _restart(self, body_sim: np.ndarray, skinned: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         self._bodies = [body_sim]
@@ -329,8 +371,9 @@ class GarmentAnimator:
     def _set_network_state(self, name: str, body_sim: np.ndarray) -> None:
         """Copy the history of one garment into its network state (x_t, x_{t−1}, body at t)."""
         state, history = self._states[name], self._history[name]
-        state.x_current = history[0].copy()
-        state.x_previous = (history[1] if len(history) > 1 else history[0]).copy()
+        rows = self._subsets[name][self._fraction].rows
+        state.x_current = history[0][rows]
+        state.x_previous = (history[1] if len(history) > 1 else history[0])[rows]
         state.body_vertices = np.asarray(body_sim, np.float32).copy()
 
     def _bridge(self, body_sim: np.ndarray, skinned: dict[str, np.ndarray], fraction: float) -> None:
@@ -367,8 +410,10 @@ class GarmentAnimator:
         simulated = [name for name, garment_plan in plan.garments.items() if garment_plan.mode == "simulate"]
         timer.lap("dynamics")
         started = time.perf_counter()
-        predicted = dict(zip(simulated, self.dynamics.step_garments([self._states[name] for name in simulated],
-                                                                    body_frame, [skinned[name] for name in simulated])))
+        subsets = [self._subsets[name][self._fraction] for name in simulated]
+        stepped = self.dynamics.step_garments([self._states[name] for name in simulated], body_frame,
+                                              [skinned[name][subset.rows] for name, subset in zip(simulated, subsets)])
+        predicted = {name: subset.expand(x, skinned[name]) for name, subset, x in zip(simulated, subsets, stepped)}
         simulate_ms = 1e3 * (time.perf_counter() - started)
         timer.lap("network")
         for name, garment_plan in plan.garments.items():
@@ -386,9 +431,10 @@ class GarmentAnimator:
             self._history[name] = ([x, previous] if garment_plan.mode == "skin_and_project" else [x, x])
             cheap_ms[name] = 1e3 * (time.perf_counter() - started)
         timer.lap("dynamics")
-        if predicted and self._optimizer is not None:
-            iterations = max(p.max_iterations for p in plan.garments.values() if p.mode == "simulate")
-            self._optimizer.config = replace(config.global_opt, iterations=min(iterations, config.global_opt.iterations))
+        iterations = min([p.max_iterations for p in plan.garments.values() if p.mode == "simulate"]
+                         + [config.global_opt.iterations, self.deadline.tier.global_iterations])
+        if predicted and self._optimizer is not None and iterations > 0:
+            self._optimizer.config = replace(config.global_opt, iterations=iterations)
             result = self._optimizer.refine(
                 predicted, {name: self._history[name] for name in predicted}, body_frame,
                 reference={name: skinned[name] for name in predicted},
