@@ -6,7 +6,7 @@ and the replay gives the same body and garments.
 Both runs play paced (bag_player pace_after/pace_topic): each camera image waits, at most
 PACE_TIMEOUT_S, for the avatar frame of the one before, so every frame is processed however slow
 or loaded the machine is (a live graph drops the frames it cannot keep up with instead; how many
-it keeps is `cha demo`'s latency table, not a test)."""
+it keeps is `cha demo`'s latency table, not a test), at the best quality tier."""
 from __future__ import annotations
 
 import subprocess
@@ -21,6 +21,9 @@ DEMO_BAG = REPO / "bags" / "demo"
 INPUT_TOPICS = "[/camera/image_raw,/camera/camera_info,/recorded/body_params]"
 PACE_TIMEOUT_S = 60.0
 RATE = 4.0  # paced: the graph sets the speed; the bag's (or the recorded session's) timing only spaces the frames
+# Paced, the graph sets the speed, so there is no deadline to keep: the best tier on every frame (a live graph's
+# deadline controller picks tiers from wall-clock times, which a replay cannot repeat).
+FIXED_TIER = "full+global"
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
@@ -29,7 +32,7 @@ def launch(bag: Path, out: Path, env: dict[str, str], extra: list[str] = ()) -> 
                "--timeout", "900", "--set", f"recorder.output={out / 'session'}",
                "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", "bag_player.pace_after=/camera/image_raw",
                "--set", "bag_player.pace_topic=/avatar_frame", "--set", f"bag_player.pace_timeout_s={PACE_TIMEOUT_S}",
-               "--set", f"bag_player.rate={RATE}", *extra]
+               "--set", f"bag_player.rate={RATE}", "--set", f"dynamics.deadline.fixed_tier={FIXED_TIER}", *extra]
     return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=1000)
 
 

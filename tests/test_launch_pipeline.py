@@ -18,7 +18,8 @@ DEMO_AVATAR = REPO / "bags" / "demo_avatar.npz"
 # Pass 1 (keyframes, then the avatar is built) at half speed: the frame selector sees most frames
 # on 2 loaded cores. Pass 2 is paced (bag_player pace_after/pace_topic): each camera image waits,
 # at most PACE_TIMEOUT_S, for the avatar frame of the one before, so every frame is animated
-# however slow the machine (how many a live graph keeps is `cha demo`'s latency table).
+# however slow the machine (how many a live graph keeps is `cha demo`'s latency table), at the best
+# quality tier (paced, there is no deadline to keep).
 RATE = 0.5
 PACE_TIMEOUT_S = 60.0
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -36,7 +37,7 @@ def pipeline_run(tmp_path_factory):
                "--set", f"rerun_bridge.output={out / 'demo.rrd'}", "--set", f"avatar_store.save_dir={out / 'avatars'}",
                "--set", f"bag_player.rate={RATE}", "--set", "bag_player.pace_after=/camera/image_raw",
                "--set", "bag_player.pace_topic=/avatar_frame", "--set", "bag_player.pace_from_pass=2",
-               "--set", f"bag_player.pace_timeout_s={PACE_TIMEOUT_S}"]
+               "--set", f"bag_player.pace_timeout_s={PACE_TIMEOUT_S}", "--set", "dynamics.deadline.fixed_tier=full+global"]
     result = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=800)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-3000:]
     messages: dict[str, list] = {}
