@@ -86,6 +86,25 @@ def array_to_image(pixels: np.ndarray, stamp: Time | None = None, frame_id: str 
     return msg
 
 
+
+def camera_info_to_msg(width: int, height: int, intrinsics: np.ndarray, stamp: Time | None = None,
+                       frame_id: str = "camera"):
+    """sensor_msgs/CameraInfo of an undistorted pinhole camera: K = intrinsics (3, 3), R = I, P = [K | 0]."""
+    from sensor_msgs.msg import CameraInfo
+
+    intrinsics = np.asarray(intrinsics, np.float64)
+    if intrinsics.shape != (3, 3) or not np.all(np.isfinite(intrinsics)):
+        raise ValueError(f"intrinsics must be a finite (3, 3) matrix, got {intrinsics.shape}")
+    info = CameraInfo(height=int(height), width=int(width), distortion_model="plumb_bob")
+    info.header.frame_id = frame_id
+    if stamp is not None:
+        info.header.stamp = stamp
+    info.d = [0.0] * 5
+    info.k = intrinsics.reshape(-1).tolist()
+    info.r = np.eye(3).reshape(-1).tolist()
+    info.p = np.hstack([intrinsics, np.zeros((3, 1))]).reshape(-1).tolist()
+    return info
+
 # --- body parameters --------------------------------------------------------------
 
 def body_params_from_msg(msg) -> SmplxParams:

@@ -27,20 +27,6 @@ DEFAULT_BAG = Path("bags/demo")
 DEFAULT_AVATAR = Path("bags/demo_avatar.npz")
 
 
-def camera_info_msg(camera, stamp):
-    from sensor_msgs.msg import CameraInfo
-
-    info = CameraInfo(height=camera.height, width=camera.width, distortion_model="plumb_bob")
-    info.header.stamp = stamp
-    info.header.frame_id = "camera"
-    intrinsics = np.asarray(camera.intrinsics, np.float64)
-    info.d = [0.0] * 5
-    info.k = intrinsics.reshape(-1).tolist()
-    info.r = np.eye(3).reshape(-1).tolist()
-    info.p = np.hstack([intrinsics, np.zeros((3, 1))]).reshape(-1).tolist()
-    return info
-
-
 def write_demo_bag(bag_path: Path, avatar_path: Path, config: DemoConfig) -> dict:
     """Render the demo and write the bag and avatar file; returns sizes and timings.
 
@@ -94,7 +80,8 @@ def _write_demo_bag(bag_path: Path, avatar_path: Path, config: DemoConfig) -> di
                                   channels=("rgb",)).rgb
             render_ms.append((time.perf_counter() - tic) * 1e3)
             bag.write_message("/camera/image_raw", conversions.array_to_image(rgb, stamp, "camera"), stamp_ns)
-            bag.write_message("/camera/camera_info", camera_info_msg(camera, stamp), stamp_ns)
+            info = conversions.camera_info_to_msg(camera.width, camera.height, camera.intrinsics, stamp)
+            bag.write_message("/camera/camera_info", info, stamp_ns)
             params = conversions.body_params_to_msg(
                 to_camera_frame(world_params, camera), stamp, "camera",
                 camera_model=BodyParams.CAMERA_PINHOLE, intrinsics=camera.intrinsics)
