@@ -97,10 +97,11 @@ class Watcher:
 class LiveGraph:
     """Context manager: runs graph_for(work_dir) (a graph dict; work_dir a temporary folder,
     removed afterwards) under launcher.ProcessGraph in a thread, logs under out/, with a Watcher
-    in this process. `result` is the graph's RunResult once it ended."""
+    in this process (watch=False: none, so that this process adds no subscriber to the graph).
+    `result` is the graph's RunResult once it ended."""
 
-    def __init__(self, graph_for, out: Path, timeout_s: float):
-        self.graph_for, self.out, self.timeout_s = graph_for, out, timeout_s
+    def __init__(self, graph_for, out: Path, timeout_s: float, watch: bool = True):
+        self.graph_for, self.out, self.timeout_s, self.watch = graph_for, out, timeout_s, watch
 
     def __enter__(self) -> LiveGraph:
         import rclpy
@@ -114,10 +115,11 @@ class LiveGraph:
         graph = self.graph_for(self.work_dir)
         self.runner = launcher.ProcessGraph(launcher.build_specs(graph), env=env, log_dir=self.out / "logs",
                                             output=open(self.out / "launch.log", "w"),
-                                            grace_s=float(graph.get("grace_s", 2.0)))
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.watcher = Watcher(self.context)
+                                            grace_s=float(graph.get("grace_s", 2.0)), cwd=REPO_ROOT)
+        self.context = Context() if self.watch else None
+        if self.watch:
+            rclpy.init(context=self.context)
+            self.watcher = Watcher(self.context)
         self.result = None
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.started = time.monotonic()
@@ -143,7 +145,8 @@ class LiveGraph:
 
         self.runner.request_stop()
         self.thread.join(timeout=60)
-        rclpy.try_shutdown(context=self.context)
+        if self.context is not None:
+            rclpy.try_shutdown(context=self.context)
         shutil.rmtree(self.work_dir, ignore_errors=True)
 
 
