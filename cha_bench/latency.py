@@ -158,11 +158,12 @@ def plot(report: LatencyReport, path: Path) -> None:
                            color="C3", alpha=0.6, linewidth=0.8)
             tier_axis.set_yticks(range(len(names)), names)
             tier_axis.set_ylabel("tier", color="C3")
-        for name, values in report.stages.items():
-            if len(values):
-                axes[1].hist(values, bins=50, histtype="step", label=name)
+        measured = {name: values for name, values in report.stages.items() if len(values)}
+        for name, values in measured.items():
+            axes[1].hist(values, bins=50, histtype="step", label=name)
         axes[1].set(xlabel="ms", ylabel="frames", title="latency distribution")
-        axes[1].legend()
+        if measured:
+            axes[1].legend()
 
 
 def print_build_timing(report: LatencyReport) -> None:

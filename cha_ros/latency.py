@@ -7,7 +7,8 @@ replay the smallest (receive time - stamp) over the pass's images, i.e. the repl
 with the fastest image delivery taken as instantaneous. A bag played more than once (loop,
 `passes`) repeats its stamps: a new pass starts where an image stamp goes back in time, and
 messages are matched by (pass, stamp), and only passes that produced avatar frames count (a
-pass in which the avatar was still being built animates nothing). Then for each frame
+pass in which the avatar was still being built animates nothing). Live input has no passes
+(its stamps never repeat): every image counts, those before the avatar too. Then for each frame
 
     hps          = arrival(/body_params)  - published(/camera/image_raw)
     dynamics     = arrival(/avatar_frame) - arrival(/body_params)
@@ -159,8 +160,9 @@ def analyse_session(bag: str | Path, live_stamps: bool = False) -> LatencyReport
             for name, ms in zip(frame.stage_names, frame.stage_ms):
                 processing.setdefault(name, []).append(float(ms))
     images, params, frames = (arrivals[topic] for topic in CHAIN)
-    animated = {pass_index for pass_index, _ in frames}
-    images = {key: arrival for key, arrival in images.items() if key[0] in animated}
+    if not live_stamps:
+        animated = {pass_index for pass_index, _ in frames}
+        images = {key: arrival for key, arrival in images.items() if key[0] in animated}
     offsets: dict[int, int] = {}
     for (pass_index, stamp), arrival in images.items():
         offsets[pass_index] = min(offsets.get(pass_index, arrival - stamp), arrival - stamp)

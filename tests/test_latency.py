@@ -97,3 +97,17 @@ def test_frames_are_counted_as_network_bridged_or_dropped_with_their_tier(tmp_pa
     assert report.output_rate(0.0, 0.249) == pytest.approx(1 / 0.249)
     assert report.output_rate(0.249, 0.7) == pytest.approx(3 / 0.451)
     assert report.output_rate(0.249, 0.8, network_only=True) == pytest.approx(3 / 0.551)
+
+
+def test_live_session_without_avatar_frames_counts_every_image_as_dropped(tmp_path):
+    """Live input (the avatar still being built): no passes to skip, all 3 images are dropped."""
+    with BagWriter(tmp_path / "session") as bag:
+        bag.add_topic("/camera/image_raw", "sensor_msgs/msg/Image")
+        for index in range(3):
+            stamp = 9_000_000_000 + index * FRAME_NS
+            bag.write_message("/camera/image_raw", array_to_image(np.zeros((2, 2, 3), np.uint8), ns_to_stamp(stamp)),
+                              stamp + 2_000_000)
+    report = analyse_session(tmp_path / "session", live_stamps=True)
+    assert (report.images, report.frames, report.dropped) == (3, 0, 3)
+    assert report.duration_s == pytest.approx(2 * FRAME_NS * 1e-9)
+    assert len(report.stages["end_to_end"]) == 0 and report.timeline.tiers == []
