@@ -23,7 +23,7 @@ from pathlib import Path
 
 from cha_bench.common import REPO_ROOT
 from cha_bench.fuzz import rss_mb
-from cha_bench.latency import live_graph
+from cha_bench.live_graphs import live_graph
 from cha_core.plotting import saved_figure
 from cha_ros import launcher
 
