@@ -12,7 +12,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "effects": ("cha_bench.effects", "scene effects planner: time saved and error per effect"),
     "live-effects": ("cha_bench.live_effects", "effects planner in the live network path: skips, ms, error vs always simulating"),
     "dynamics": ("cha_bench.dynamics.bench", "cloth dynamics network vs baselines: Table I/VI, generalisation, speed, Pareto"),
-    "latency": ("cha_bench.latency", "graph latency at 30 Hz live input: per stage mean/p95, drops, serialization"),
+    "latency": ("cha_bench.latency", "graph latency at 30 Hz live input (demo bag or --video; --graph saved|build): "
+                "per stage mean/p95, CPU ms per node, network/bridged/dropped frames, serialization"),
     "recon": ("cha_bench.recon.bench", "canonical reconstruction: P2S/Chamfer/normal vs N frames, fusion, grid; s/subject"),
     "fuzz": ("cha_bench.fuzz", "hostile messages to every node (own process): dropped, crashes, hangs, RSS"),
     "faults": ("cha_bench.faults", "SIGKILL each node of the streaming graph: respawn, time to the stream again"),
