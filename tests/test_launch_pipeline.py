@@ -113,9 +113,13 @@ def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeli
 
     _, messages, _ = pipeline_run
     avatar = avatar_from_msg(messages["/avatar"][-1])
-    frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m) for m in messages["/avatar_frame"]}
+    frames = {stamp_to_ns(m.header.stamp): avatar_frame_vertices(m) for m in messages["/avatar_frame"]
+              if m.avatar_id == avatar.avatar_id}
     images = {header_stamp_ns(raw) for _, _, _, raw in BagReader(DEMO_BAG).messages(["/camera/image_raw"])}
     assert set(frames) == images, "paced pass 2: one animated frame per camera image"
+    previews = [m for m in messages["/avatar_frame"] if m.avatar_id.startswith("preview:")]
+    assert previews, "pass 1: the body streams (preview) while the avatar is built"
+    assert all(len(m.garment_vertices) == 0 for m in previews)
     for body, garments in frames.values():
         assert body.shape == avatar.body.vertices.shape and np.isfinite(body).all()
         assert all(np.isfinite(garment).all() for garment in garments)
