@@ -181,20 +181,23 @@ def test_tether_keeps_a_garment_on_a_body_that_slides_away():
     assert ends["tethered"].max() <= 0.03 + 0.006 + 0.005  # slack + the start gap (3-6 mm) + the collision push
 
 
-def test_garments_on_threads_step_exactly_as_one_after_the_other():
+def test_garments_on_threads_or_batched_step_as_one_after_the_other():
     sphere, faces = sphere_body(0.15, subdivisions=3)
     rest, _ = grid_cloth(14, 0.3, 0.16)
     garments = [rest, rest[::2] + [0.0, 0.02, 0.0], rest + [0.0, 0.05, 0.0]]
     results = []
-    for threads in (1, 3):
+    for threads, batched in ((1, False), (3, False), (1, True), (3, True)):
         dynamics = ClothDynamics(garment_threads=threads)
         states = [dynamics.start(garment, MATERIAL_PRESETS["cotton"], garment, sphere, faces, DT) for garment in garments]
         for frame in range(1, 4):
-            stepped = dynamics.step_garments(states, dynamics.prepare_body(sphere + [0.0, 0.01 * frame, 0.0], faces))
+            stepped = dynamics.step_garments(states, dynamics.prepare_body(sphere + [0.0, 0.01 * frame, 0.0], faces),
+                                             batched=batched)
         results.append(stepped)
         assert all(state.frame == 3 and state.last_timing["network"] > 0 for state in states)
-    for serial, threaded in zip(*results):
-        np.testing.assert_array_equal(serial, threaded)
+    serial = results[0]
+    for other in results[1:]:  # threads and one batched network call (disjoint graphs side by side) alike
+        for garment, again in zip(serial, other, strict=True):
+            np.testing.assert_allclose(again, garment, rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="garment_threads"):
         ClothDynamics(garment_threads=0)
 

@@ -226,8 +226,8 @@ def test_the_network_sees_an_upright_body_whatever_the_input_frame(avatar, one_t
         dynamics = RecordingDynamics.from_model(tiny.model, tiny.feature_config)
         dynamics.head, dynamics.foot = int(np.argmax(avatar.body.vertices[:, 1])), int(np.argmin(avatar.body.vertices[:, 1]))
         dynamics.head_above_feet = []
-        animator_ = GarmentAnimator(AnimatorConfig(solver="network+global", up=up, deadline=DeadlineConfig(enabled=False)),
-                                    dynamics)
+        animator_ = GarmentAnimator(AnimatorConfig(solver="network+global", up=up, batch_garments=False,  # step() records
+                                                   deadline=DeadlineConfig(enabled=False)), dynamics)
         animator_.set_avatar(avatar)
         frames = []
         for index in range(4):

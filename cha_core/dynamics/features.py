@@ -13,7 +13,7 @@ Proximity is measured at the inertial prediction x̃ = x_t + v Δt against the b
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -124,6 +124,37 @@ class FrameInputs:
     interpolation_index: torch.Tensor
     interpolation_weight: torch.Tensor
     proximity: BodyProximity | None = None
+
+
+def concatenate_inputs(inputs: list[FrameInputs]) -> tuple[FrameInputs, list[int]]:
+    """Several garments' inputs as one graph of disjoint parts (indices offset by the rows before):
+    (FrameInputs, row offsets [0, V_0, V_0 + V_1, ...]). The network's outputs split at the offsets are
+    each garment's own (message passing never crosses parts); proximity is left out (per garment)."""
+    if not inputs:
+        raise ValueError("need at least one garment's inputs")
+    rows, coarse_rows = [0], [0]
+    for part in inputs:
+        rows.append(rows[-1] + part.node.shape[0])
+        coarse_rows.append(coarse_rows[-1] + part.coarse_nodes.shape[0])
+    fine_offset = {"edges", "body_target", "coarse_nodes"}
+    coarse_offset = {"coarse_edges", "coarse_body_target", "interpolation_index"}
+    columns = {int(part.interpolation_index.shape[1]) for part in inputs}
+    if len(columns) != 1:
+        raise ValueError(f"garments need one interpolation width to be joined, got {sorted(columns)}")
+    joined = {}
+    for item in fields(FrameInputs):
+        if item.name == "proximity":
+            continue
+        values = []
+        for index, part in enumerate(inputs):
+            value = getattr(part, item.name)
+            if item.name in fine_offset:
+                value = value + rows[index]
+            elif item.name in coarse_offset:
+                value = value + coarse_rows[index]
+            values.append(value)
+        joined[item.name] = torch.cat(values, dim=1 if item.name in ("edges", "coarse_edges") else 0)
+    return FrameInputs(**joined), rows
 
 
 @dataclass

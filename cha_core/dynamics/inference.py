@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from cha_core.config import config_from_dict
-from cha_core.dynamics.features import BodyFrame, BodySurface, FeatureConfig, GarmentGraph, GraphCache, frame_inputs
+from cha_core.dynamics.features import (BodyFrame, BodySurface, FeatureConfig, FrameInputs, GarmentGraph, GraphCache,
+                                        concatenate_inputs, frame_inputs)
 from cha_core.dynamics.graph import StrainLimiter, push_out_of_body, tether_to_anchor, without_inward_motion
 from cha_core.dynamics.model import ClothDynamicsNet, ModelConfig, TracedNet, integrate
 from cha_core.dynamics.sequences import START_CLEARANCE_M, clear_of_body
@@ -233,24 +234,38 @@ class ClothDynamics:
         """Advance one frame against the body at t + 1 ((N, 3) vertices or a prepared BodyFrame);
         anchor (V, 3): the skinned garment at t + 1, which the projection's tether keeps the garment
         near (None: no tether). Updates `state` and returns the new garment positions (V, 3) float32."""
-        shape = (body_next.vertices if isinstance(body_next, BodyFrame) else np.asarray(body_next)).shape
-        if shape != state.body_vertices.shape:
-            raise ValueError(f"body must have shape {state.body_vertices.shape}, got {shape}")
-        body = body_next if isinstance(body_next, BodyFrame) else BodyFrame(body_next, state.body_surface)
+        body = self._body_frame(state, body_next)
         started = time.perf_counter()
-        body_velocity = (body.vertices - state.body_vertices) / state.dt
-        inputs, state.cache = frame_inputs(state.graph, state.x_current, state.x_previous, body, body_velocity,
-                                           state.dt, self.feature_config, state.cache)
+        inputs = self._features(state, body)
         featured = time.perf_counter()
         with torch.inference_mode():
             acceleration = self.model(inputs, self.levels).total if self._traced is None else self._traced(inputs)
+        return self._finish(state, inputs, acceleration, body, anchor, (started, featured, time.perf_counter()))
+
+    def _body_frame(self, state: GarmentState, body_next: np.ndarray | BodyFrame) -> BodyFrame:
+        shape = (body_next.vertices if isinstance(body_next, BodyFrame) else np.asarray(body_next)).shape
+        if shape != state.body_vertices.shape:
+            raise ValueError(f"body must have shape {state.body_vertices.shape}, got {shape}")
+        return body_next if isinstance(body_next, BodyFrame) else BodyFrame(body_next, state.body_surface)
+
+    def _features(self, state: GarmentState, body: BodyFrame) -> FrameInputs:
+        body_velocity = (body.vertices - state.body_vertices) / state.dt
+        inputs, state.cache = frame_inputs(state.graph, state.x_current, state.x_previous, body, body_velocity,
+                                           state.dt, self.feature_config, state.cache)
+        return inputs
+
+    def _finish(self, state: GarmentState, inputs: FrameInputs, acceleration: torch.Tensor, body: BodyFrame,
+                anchor: np.ndarray | None, times: tuple[float, float, float]) -> np.ndarray:
+        """Integrate, project and advance `state` (times: perf_counter at the start, after the
+        features, after the network)."""
+        with torch.inference_mode():
             x_next = integrate(torch.from_numpy(state.x_current), torch.from_numpy(state.x_previous),
                                acceleration, state.dt).numpy()
-        predicted = time.perf_counter()
         if anchor is not None and np.shape(anchor) != state.x_current.shape:
             raise ValueError(f"anchor must have shape {state.x_current.shape}, got {np.shape(anchor)}")
         x_next = self.projection.apply(x_next, state.limiter, inputs.proximity, body.vertices, anchor,
                                        state.tether_radius)
+        started, featured, predicted = times
         state.last_timing = {"features": featured - started, "network": predicted - featured,
                              "projection": time.perf_counter() - predicted}
         state.x_previous, state.x_current = state.x_current, np.ascontiguousarray(x_next, np.float32)
@@ -259,13 +274,33 @@ class ClothDynamics:
         return state.x_current.copy()
 
     def step_garments(self, states: list[GarmentState], body_next: BodyFrame,
-                      anchors: list[np.ndarray] | None = None) -> list[np.ndarray]:
+                      anchors: list[np.ndarray] | None = None, batched: bool = False) -> list[np.ndarray]:
         """`step` every garment of one body against the same prepared body frame (anchors: each
         garment's skinned positions at t + 1, or None), up to `garment_threads` at once; the new
-        positions in the order of `states`."""
+        positions in the order of `states`. batched: one network call on all garments' graphs
+        side by side (features.concatenate_inputs; the per-call cost is paid once, which matters for
+        small garments), features and projections still up to `garment_threads` at once."""
         anchors = [None] * len(states) if anchors is None else anchors
         if len(anchors) != len(states):
             raise ValueError(f"need one anchor per garment: {len(states)} garments, {len(anchors)} anchors")
+        if batched and len(states) > 1:
+            return self._step_batched(states, body_next, anchors)
         if self._pool is None or len(states) < 2:
             return [self.step(state, body_next, anchor) for state, anchor in zip(states, anchors)]
         return list(self._pool.map(lambda pair: self.step(pair[0], body_next, pair[1]), zip(states, anchors)))
+
+    def _map(self, function, *items) -> list:
+        return list(map(function, *items)) if self._pool is None else list(self._pool.map(function, *items))
+
+    def _step_batched(self, states: list[GarmentState], body_next: BodyFrame, anchors: list) -> list[np.ndarray]:
+        bodies = [self._body_frame(state, body_next) for state in states]
+        started = time.perf_counter()
+        inputs = self._map(self._features, states, bodies)
+        featured = time.perf_counter()
+        joined, rows = concatenate_inputs(inputs)
+        with torch.inference_mode():
+            acceleration = self.model(joined, self.levels).total if self._traced is None else self._traced(joined)
+        times = (started, featured, time.perf_counter())
+        parts = [acceleration[start:end] for start, end in zip(rows[:-1], rows[1:])]
+        return self._map(lambda state, part, garment_inputs, body, anchor: self._finish(
+            state, garment_inputs, part, body, anchor, times), states, parts, inputs, bodies, anchors)

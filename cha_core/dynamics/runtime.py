@@ -119,6 +119,8 @@ class AnimatorConfig:
     garment_threads: int = setting(2, "simulated garments the network steps at once, each on its own thread "
                                       "(ClothDynamics.garment_threads; 2 garments on 2 cores: 8k vertices in "
                                       "31 ms instead of 53)")
+    batch_garments: bool = setting(True, "one network call on all simulated garments' graphs side by side (features "
+                                         "and projections still on garment_threads threads): the per-call cost once")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -412,7 +414,8 @@ class GarmentAnimator:
         started = time.perf_counter()
         subsets = [self._subsets[name][self._fraction] for name in simulated]
         stepped = self.dynamics.step_garments([self._states[name] for name in simulated], body_frame,
-                                              [skinned[name][subset.rows] for name, subset in zip(simulated, subsets)])
+                                              [skinned[name][subset.rows] for name, subset in zip(simulated, subsets)],
+                                              batched=config.batch_garments)
         predicted = {name: subset.expand(x, skinned[name]) for name, subset, x in zip(simulated, subsets, stepped)}
         simulate_ms = 1e3 * (time.perf_counter() - started)
         timer.lap("network")
