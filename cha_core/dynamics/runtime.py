@@ -153,7 +153,8 @@ class AnimatedFrame:
     """One animated frame in the input frame: body (N, 3) and garments [(V_g, 3)] float32 m
     (avatar order); stage_ms {stage: ms} in order of first use (posing; network: the network
     steps; global_opt; dynamics: everything else: planner, cheap paths, reference solver);
-    effects: the planner's decisions and the animator's notes; missed_frames: frame times skipped before this frame (0 = consecutive);
+    effects: the planner's decisions and the animator's notes; missed_frames: frame times skipped
+    before this frame (0 = consecutive);
     restarted: the garments restarted from the skinned pose; plan_changed: the effect decisions
     or the tier differ from the previous frame's (worth logging); tier: the quality tier the network
     ran at (cha_core.dynamics.tiers; None: the network did not run this frame)."""
