@@ -8,7 +8,9 @@ Each timer tick (at `rate_hz`, or the video's own frame rate) publishes the next
 other than the video's plays it faster or slower. Frames are decoded (and downscaled to
 `max_size`, converted to rgb8 messages) ahead of time on a thread, so decoding does not jitter
 the publishing; a tick whose frame is not decoded yet publishes nothing and counts as `late`
-on /diagnostics. The camera has no calibration: K follows from the assumed vertical field of
+on /diagnostics. A looping video whose frames fit in `loop_cache_mb` is decoded once: later loops
+publish the kept messages, so a short clip played for minutes costs what a camera driver's publishing
+costs, not a video decoder's. The camera has no calibration: K follows from the assumed vertical field of
 view (cha_core.hps's DEFAULT_VERTICAL_FOV_DEG, as hps assumes without CameraInfo), square
 pixels, centred principal point. At the end of the video it starts over (`loop`) or the node
 exits with code 0, as it does after `duration_s`.
@@ -110,6 +112,9 @@ class VideoSource(Node):
         vertical_fov_deg = float(declare(self, "assumed_vertical_fov_deg", DEFAULT_VERTICAL_FOV_DEG,
                                          "vertical field of view of the camera's K, deg (the video has no calibration)"))
         self.frame_id = declare(self, "frame_id", "camera", "frame_id of the images (camera optical frame)")
+        self.loop_cache_bytes = 1e6 * float(declare(self, "loop_cache_mb", 256.0,
+                                                    "a looping video whose frames fit in this many MB is decoded "
+                                                    "once (0: decode every loop)"))
         self.wait_for = [(topic, int(count or 1)) for topic, _, count in
                          (entry.partition(":") for entry in declare_string_list(
                              self, "wait_for_subscribers",
@@ -151,7 +156,10 @@ class VideoSource(Node):
                                f"fy {self.intrinsics[1, 1]:.1f} px (assumed {vertical_fov_deg:g} deg vertical FOV)")
 
     def _decode(self) -> None:
-        """Decoder thread: fills `frames` with rgb8 messages (None at the end of a video that does not loop)."""
+        """Decoder thread: fills `frames` with rgb8 messages (None at the end of a video that does not loop);
+        the first pass's messages are kept while they fit in loop_cache_mb, and replayed if all of them did."""
+        kept: list[Image] | None = [] if self.loop and self.loop_cache_bytes > 0 else None
+        kept_bytes = 0
         while not self.stopping.is_set():
             started = time.perf_counter()
             rgb = self.reader.read()
@@ -159,12 +167,29 @@ class VideoSource(Node):
                 if not self.loop:
                     self._put(None)
                     return
-                self.reader.rewind()
                 self.loops += 1
+                if kept:
+                    self.get_logger().info(f"{len(kept)} frames ({kept_bytes / 1e6:.0f} MB) kept: later loops "
+                                           f"are not decoded again")
+                    self._replay(kept)
+                    return
+                self.reader.rewind()
                 continue
             msg = array_to_image(rgb, frame_id=self.frame_id)
             self.decode_ms = 1e3 * (time.perf_counter() - started)
+            if kept is not None:
+                kept_bytes += len(msg.data)
+                if kept_bytes <= self.loop_cache_bytes:
+                    kept.append(msg)
+                else:
+                    kept = None
             self._put(msg)
+
+    def _replay(self, kept: list[Image]) -> None:
+        while not self.stopping.is_set():
+            for msg in kept:
+                self._put(msg)
+            self.loops += 1
 
     def _put(self, item) -> None:
         while not self.stopping.is_set():

@@ -120,7 +120,8 @@ def test_node_publishes_the_video_with_wall_stamps_and_the_assumed_camera(video,
 
 
 @pytest.mark.ros
-def test_node_loops_the_video_until_duration(video, rclpy_context, executor):
+@pytest.mark.parametrize("cache_mb", [0.0, 256.0])
+def test_node_loops_the_video_until_duration(video, rclpy_context, executor, cache_mb):
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Image
@@ -134,7 +135,8 @@ def test_node_loops_the_video_until_duration(video, rclpy_context, executor):
     listener.create_subscription(Image, "/camera/image_raw",
                                  lambda msg: levels.append(right_half_level(image_to_array(msg))), RELIABLE_QUEUE)
     source = VideoSource(context=rclpy_context, parameter_overrides=[
-        Parameter("video", value=str(video)), Parameter("rate_hz", value=50.0), Parameter("duration_s", value=0.6)])
+        Parameter("video", value=str(video)), Parameter("rate_hz", value=50.0), Parameter("duration_s", value=0.6),
+        Parameter("loop_cache_mb", value=cache_mb)])
     executor.add_node(listener)
     executor.add_node(source)
     _spin(executor, 30.0, until=lambda: not rclpy_context.ok())
@@ -143,6 +145,8 @@ def test_node_loops_the_video_until_duration(video, rclpy_context, executor):
     # after the last frame the video starts over: the gray level falls back to frame 0's
     wrap = next(i for i in range(1, len(levels)) if levels[i] < levels[i - 1] - 100)
     assert abs(levels[wrap] - gray_level(0)) < 8 and abs(levels[wrap - 1] - gray_level(FRAMES - 1)) < 8
+    # kept or decoded again, every loop shows the same frames
+    assert levels[wrap:wrap + FRAMES] == levels[wrap - FRAMES:wrap] or len(levels) < wrap + FRAMES
 
 
 @pytest.mark.ros
