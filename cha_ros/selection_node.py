@@ -4,6 +4,13 @@ publishes them as a latched cha_msgs/KeyframeSet.
 Images and body parameters are paired by stamp in small bounded buffers; every paired
 frame is offered to cha_core.selection.KeyframeSelector, and only the frames that are
 still candidates keep their image, camera info and parameters.
+
+One build per person (cha_core.selection.RebuildPolicy): after the first set, a new one is
+published only when it shrinks the largest uncovered yaw gap by `min_gap_reduction_deg`, so a
+looping video or a person turning again does not rebuild the avatar; once no set could do that,
+the node stops pairing frames. A rebuild is asked for on the `~/rebuild` service
+(std_srvs/Trigger) or the `rebuild` topic (std_msgs/Empty, recordable and scriptable): the node
+forgets its frames and publishes the next ready set from the frames that follow.
 """
 from __future__ import annotations
 
@@ -15,8 +22,11 @@ import numpy as np
 from cha_msgs.msg import BodyParams, KeyframeSet
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Empty
+from std_srvs.srv import Trigger
 
-from cha_core.selection import FRAME_CONVENTIONS, KeyframeSelector, SelectorConfig, yaw_from_global_orient
+from cha_core.selection import (FRAME_CONVENTIONS, KeyframeSelector, RebuildConfig, RebuildPolicy, Selection,
+                                 SelectorConfig, yaw_from_global_orient)
 from cha_ros.conversions import body_params_from_msg, image_to_array, ns_to_stamp, stamp_to_ns
 from cha_ros.hps_node import camera_qos
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY, Diagnostics, declare, declare_config, guarded, run_node
@@ -54,14 +64,11 @@ class FrameSelectorNode(Node):
     def __init__(self, **node_options):
         super().__init__("frame_selector", **node_options)
         self.selector = KeyframeSelector(declare_config(self, SelectorConfig))
+        self.policy = RebuildPolicy(self.selector.config.num_keyframes, declare_config(self, RebuildConfig))
         self.yaw_frame = declare(self, "yaw_frame", "camera",
                                  "frame of global_orient: camera (optical, y down) or world (y up)")
         if self.yaw_frame not in FRAME_CONVENTIONS:
             raise ValueError(f"yaw_frame must be one of {FRAME_CONVENTIONS}, got {self.yaw_frame!r}")
-        self.republish = declare(self, "republish_on_improvement", True,
-                                 "after the first set, publish again when the largest gap shrinks")
-        self.improvement = math.radians(declare(self, "improvement_deg", 2.0,
-                                                "gap reduction that counts as an improvement, deg"))
         self.tolerance_ns = int(1e6 * declare(self, "stamp_tolerance_ms", 1.0,
                                               "largest stamp difference that pairs image and params, ms"))
         pair_buffer = declare(self, "pair_buffer", 10, "unpaired images / params kept while waiting")
@@ -73,7 +80,7 @@ class FrameSelectorNode(Node):
         self.latest_camera_info: CameraInfo | None = None
         self.frames: dict[int, tuple[Image, BodyParams, CameraInfo]] = {}
         self.next_index = 0
-        self.published_gap: float | None = None
+        self.sets_published = 0
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(KeyframeSet, "keyframes", LATCHED)
         self.create_subscription(Image, "camera/image_raw",
@@ -82,10 +89,27 @@ class FrameSelectorNode(Node):
                                  guarded(self.diagnostics, "camera_info", self.on_camera_info), image_qos)
         self.create_subscription(BodyParams, "body_params",
                                  guarded(self.diagnostics, "body_params", self.on_params), NEWEST_ONLY)
+        self.create_subscription(Empty, "rebuild", lambda _: self.request_rebuild("the rebuild topic"), NEWEST_ONLY)
+        self.create_service(Trigger, "~/rebuild", self.on_rebuild_service)
 
     @property
     def finished(self) -> bool:
-        return self.published_gap is not None and not self.republish
+        """No later frame could change what is published (until a rebuild request)."""
+        return not self.policy.wants_frames
+
+    def on_rebuild_service(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.request_rebuild("the rebuild service")
+        response.success = True
+        response.message = "collecting a new keyframe set: the next ready one is published"
+        return response
+
+    def request_rebuild(self, source: str) -> None:
+        self.selector.reset()
+        self.frames.clear()
+        self.policy.request_rebuild()
+        self.get_logger().info(f"rebuild asked for on {source}: collecting a new keyframe set")
+        self.diagnostics.ok("collecting a new keyframe set (rebuild requested)", frames=0, candidates=0)
+        self.diagnostics.publish()
 
     def on_camera_info(self, msg: CameraInfo) -> None:
         validate_camera_info(msg)
@@ -130,10 +154,10 @@ class FrameSelectorNode(Node):
         if not self.selector.ready():
             return
         selection = self.selector.select()
-        if self.published_gap is None or selection.max_gap < self.published_gap - self.improvement:
+        if self.policy.should_publish(selection):
             self.publish_selection(selection)
 
-    def publish_selection(self, selection) -> None:
+    def publish_selection(self, selection: Selection) -> None:
         msg = KeyframeSet()
         msg.header.stamp = self.get_clock().now().to_msg()
         for index, stamp_ns, yaw, reason in zip(selection.indices, selection.stamps_ns, selection.yaws,
@@ -148,7 +172,10 @@ class FrameSelectorNode(Node):
             msg.reasons.append(reason)
         msg.max_gap = float(selection.max_gap)
         self.publisher.publish(msg)
-        self.published_gap = selection.max_gap
+        self.policy.published(selection)
+        self.sets_published += 1
+        self.diagnostics.ok(sets_published=self.sets_published,
+                            published_max_gap_deg=f"{math.degrees(selection.max_gap):.1f}")
         self.get_logger().info(f"published {len(selection.indices)} keyframes, largest yaw gap "
                                f"{math.degrees(selection.max_gap):.0f}°: " + " | ".join(selection.reasons))
 

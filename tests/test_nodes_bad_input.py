@@ -18,6 +18,8 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
+from std_msgs.msg import Empty  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
 
 from cha_core.body.smplx_layout import SmplxParams  # noqa: E402
 from cha_ros.conversions import array_to_image, body_params_to_msg, ns_to_stamp, stamp_to_ns  # noqa: E402
@@ -122,10 +124,11 @@ def feed_frames(probe, selector, params, images, yaws, confidences, first_index=
     """Publish body parameters then the image of each frame, waiting until it is paired."""
     for k, (yaw, confidence) in enumerate(zip(yaws, confidences), start=first_index):
         stamp = (k + 1) * FRAME_NS
+        seen = selector.selector.frames_seen
         params.publish(params_msg(stamp, yaw, confidence))
-        probe.spin_until(lambda: selector.params.items or selector.selector.frames_seen > k, "the parameters")
+        probe.spin_until(lambda: selector.params.items or selector.selector.frames_seen > seen, "the parameters")
         images.publish(good_image(stamp))
-        probe.spin_until(lambda: selector.selector.frames_seen == k + 1, f"frame {k} to pair")
+        probe.spin_until(lambda: selector.selector.frames_seen == seen + 1, f"frame {k} to pair")
 
 
 def test_hps_node_drops_bad_input_and_keeps_publishing(rclpy_context):
@@ -239,7 +242,7 @@ def test_frame_selector_drops_bad_input_and_publishes_keyframes(rclpy_context):
 
 def test_frame_selector_republishes_on_improvement(rclpy_context):
     selector = FrameSelectorNode(context=rclpy_context, parameter_overrides=[
-        Parameter("num_keyframes", value=4), Parameter("improvement_deg", value=3.0)])
+        Parameter("num_keyframes", value=4), Parameter("min_gap_reduction_deg", value=3.0)])
     probe = Probe(rclpy_context, selector)
     try:
         images = probe.node.create_publisher(Image, "camera/image_raw", NEWEST_ONLY)
@@ -250,7 +253,7 @@ def test_frame_selector_republishes_on_improvement(rclpy_context):
         probe.spin_until(lambda: keyframes, "the first keyframe set")
         assert math.degrees(keyframes[0].max_gap) == pytest.approx(95.0, abs=1e-3)
         # A more confident frame at 87° replaces 85° (within the 4° de-duplication): the largest
-        # gap shrinks by 2° only, not by improvement_deg; then 90° (more confident again) by 5°.
+        # gap shrinks by 2° only, not by min_gap_reduction_deg; then 90° (more confident again) by 5°.
         feed_frames(probe, selector, params, images, [87.0], [0.95], first_index=4)
         probe.spin_for(0.2)
         assert len(keyframes) == 1 and 4 in selector.selector.candidate_indices
@@ -259,6 +262,50 @@ def test_frame_selector_republishes_on_improvement(rclpy_context):
         assert math.degrees(keyframes[1].max_gap) == pytest.approx(90.0, abs=1e-3)
         assert list(keyframes[1].source_indices) == [3, 0, 5, 2]
         assert camera_infos_empty(keyframes[1])
+    finally:
+        probe.close()
+
+
+def test_frame_selector_publishes_one_set_per_loop_of_the_same_frames_and_rebuilds_when_asked(rclpy_context):
+    # Complete at 90° + 20°: the set's 108° gap leaves room for a 15° gain, so the node keeps
+    # pairing frames after it (the looped frames are seen, not skipped).
+    selector = FrameSelectorNode(context=rclpy_context, parameter_overrides=[
+        Parameter("num_keyframes", value=4), Parameter("coverage_tolerance_deg", value=20.0)])
+    probe = Probe(rclpy_context, selector)
+    try:
+        images = probe.node.create_publisher(Image, "camera/image_raw", NEWEST_ONLY)
+        params = probe.node.create_publisher(BodyParams, "body_params", NEWEST_ONLY)
+        rebuild_topic = probe.node.create_publisher(Empty, "rebuild", NEWEST_ONLY)
+        rebuild_service = probe.node.create_client(Trigger, "/frame_selector/rebuild")
+        keyframes = probe.record(KeyframeSet, "keyframes", LATCHED)
+        probe.wait_matched([images, params, rebuild_topic, selector.publisher], [])
+        probe.spin_until(rebuild_service.service_is_ready, "the rebuild service")
+        loop = [0.0, 108.0, 180.0, -90.0]
+        feed_frames(probe, selector, params, images, loop, [0.9] * 4)
+        probe.spin_until(lambda: keyframes, "the first keyframe set")
+        # The second loop as a live HPS sees it: each yaw within 2° and more confident, so every
+        # frame replaces its twin; the largest gap shrinks 108° -> 105°, less than 15°.
+        feed_frames(probe, selector, params, images, [1.0, 106.0, 181.0, -91.0], [0.95] * 4, first_index=4)
+        probe.spin_for(0.3)
+        assert len(keyframes) == 1 and selector.selector.frames_seen == 8 and not selector.finished
+        assert sorted(selector.selector.candidate_indices) == [4, 5, 6, 7]
+        assert math.degrees(selector.selector.select().max_gap) == pytest.approx(105.0, abs=1e-3)
+        assert math.degrees(keyframes[0].max_gap) == pytest.approx(108.0, abs=1e-3)
+        assert list(keyframes[0].source_indices) == [3, 0, 1, 2]
+
+        future = rebuild_service.call_async(Trigger.Request())
+        probe.spin_until(future.done, "the rebuild service's answer")
+        assert future.result().success and selector.selector.frames_seen == 0 and not selector.frames
+        feed_frames(probe, selector, params, images, loop, [0.9] * 4, first_index=8)
+        probe.spin_until(lambda: len(keyframes) == 2, "the keyframe set after the rebuild service")
+        assert list(keyframes[1].source_indices) == [11, 8, 9, 10]   # the frames after the request
+
+        rebuild_topic.publish(Empty())
+        probe.spin_until(lambda: selector.selector.frames_seen == 0, "the rebuild topic")
+        feed_frames(probe, selector, params, images, loop, [0.9] * 4, first_index=12)
+        probe.spin_until(lambda: len(keyframes) == 3, "the keyframe set after the rebuild topic")
+        assert list(keyframes[2].source_indices) == [15, 12, 13, 14]
+        assert any(s.message.startswith("collecting a new keyframe set") for s in probe.statuses)
     finally:
         probe.close()
 

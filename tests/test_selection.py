@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cha_core.selection import (KeyframeSelector, SelectorConfig, choose_covering, circular_gaps,
+from cha_core.selection import (KeyframeSelector, RebuildConfig, RebuildPolicy, Selection, SelectorConfig,
+                                choose_covering, circular_gaps,
                                 view_name, wrap_angle, yaw_from_global_orient)
 
 FACING_CAMERA = Rotation.from_rotvec([math.pi, 0.0, 0.0])
@@ -193,3 +194,83 @@ def test_candidates_stay_bounded_on_a_long_stream():
         selector.add(index, index, float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.5, 1.0)))
     assert len(selector.candidate_indices) <= 90
     assert selector.select().complete
+
+
+def looped_turns(policy: RebuildPolicy, selector: KeyframeSelector, loops: int) -> list[tuple[int, Selection]]:
+    """A turn-around video looped, as a live HPS sees it (yaw jitter ±3°, confidence 0.6-1.0):
+    (loop, selection) of every set the policy publishes."""
+    rng = np.random.default_rng(3)
+    published, index = [], 0
+    for loop in range(loops):
+        for frame in range(300):   # one turn in 10 s at 30 fps
+            yaw = math.radians(frame * 1.2 - 180.0 + rng.uniform(-3.0, 3.0))
+            selector.add(index, index, yaw, float(rng.uniform(0.6, 1.0)))
+            index += 1
+            if policy.wants_frames and selector.ready() and policy.should_publish(selection := selector.select()):
+                policy.published(selection)
+                published.append((loop, selection))
+    return published
+
+
+def test_rebuild_policy_publishes_one_set_per_person_over_repeated_turns():
+    """The first complete set is published; later loops only swap in near-equal frames and publish
+    nothing (a 2° margin, as before, rebuilt in the second loop); a rebuild request starts over."""
+    selector, policy = KeyframeSelector(), RebuildPolicy(5)
+    published = looped_turns(policy, selector, loops=3)
+    assert [loop for loop, _ in published] == [0]
+    first = published[0][1]
+    assert first.complete and math.degrees(first.max_gap) == pytest.approx(81.0, abs=0.1)
+    # a complete set is within 10° of the best possible 72°: no set can shrink its gap by 15°
+    assert not policy.wants_frames
+    small_margin = looped_turns(RebuildPolicy(5, RebuildConfig(min_gap_reduction_deg=2.0)), KeyframeSelector(), 3)
+    assert [loop for loop, _ in small_margin] == [0, 0, 1]
+    assert math.degrees(small_margin[-1][1].max_gap) == pytest.approx(72.7, abs=0.1)
+
+    policy.request_rebuild()
+    selector.reset()
+    assert policy.wants_frames and selector.frames_seen == 0 and not selector.candidate_indices
+    assert feed(selector, [i * 1.2 - 180.0 for i in range(300)]) is not None
+    assert policy.should_publish(selector.select())
+
+
+def test_rebuild_policy_replaces_an_incomplete_set_only_when_the_gap_shrinks_by_the_margin():
+    policy = RebuildPolicy(4, RebuildConfig(min_gap_reduction_deg=15.0))
+    selector = KeyframeSelector(SelectorConfig(num_keyframes=4, max_frames=50))
+    # Half a turn seen when max_frames forces the first set: 0°, 59°, 118°, 176°.
+    assert feed(selector, [i * 180.0 / 49 for i in range(50)]) == 49
+    first = selector.select()
+    assert not first.complete and math.degrees(first.max_gap) == pytest.approx(183.7, abs=0.1)
+    assert policy.should_publish(first)
+    policy.published(first)
+    assert policy.wants_frames                      # 180° - 90° leaves room for a 15° gain
+
+    def offer(yaw_deg: float, index: int) -> Selection:
+        selector.add(index, index, math.radians(yaw_deg), 0.9)
+        return selector.select()
+
+    slightly_better = offer(-170.0, 100)            # -170°, 0°, 59°, 118°: 183.7° -> 170°, less than 15°
+    assert math.degrees(slightly_better.max_gap) == pytest.approx(170.0)
+    assert not policy.should_publish(slightly_better)
+    better = offer(-110.0, 101)                     # -110°, 0°, 81°, 162°: the gap 110°
+    assert math.degrees(better.max_gap) == pytest.approx(110.0)
+    assert policy.should_publish(better)
+    policy.published(better)
+    assert policy.published_gap == better.max_gap
+
+
+def test_rebuild_policy_without_republishing_and_bad_config():
+    policy = RebuildPolicy(5, RebuildConfig(republish_on_improvement=False))
+    selector = KeyframeSelector(SelectorConfig(max_frames=10))
+    feed(selector, [0.0] * 10)
+    only_front = selector.select()
+    assert policy.should_publish(only_front)
+    policy.published(only_front)
+    assert not policy.wants_frames
+    feed(selector, [i * 1.2 - 180.0 for i in range(300)])
+    assert not policy.should_publish(selector.select())
+    policy.request_rebuild()
+    assert policy.wants_frames and policy.should_publish(selector.select())
+    with pytest.raises(ValueError, match="min_gap_reduction_deg"):
+        RebuildPolicy(5, RebuildConfig(min_gap_reduction_deg=0.0))
+    with pytest.raises(ValueError, match="num_keyframes"):
+        RebuildPolicy(0)

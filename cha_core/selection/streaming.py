@@ -88,6 +88,12 @@ class KeyframeSelector:
         """Frame indices currently held (the node keeps these frames' data)."""
         return [candidate.index for candidate in self._candidates]
 
+    def reset(self) -> None:
+        """Forget every frame offered so far (a rebuild starts from a fresh turn)."""
+        self.frames_seen = 0
+        self._candidates = []
+        self._cached = None
+
     def add(self, index: int, stamp_ns: int, yaw: float, confidence: float) -> bool:
         """Offer one frame (yaw in rad, confidence in [0, 1]); True if it is now a candidate.
 
