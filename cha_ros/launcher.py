@@ -17,6 +17,8 @@ Graph YAML format:
                                     # done), as ros2 launch does; an exit_ends_graph node's exit 0
                                     # still ends the graph. A respawning node never fails the graph.
         respawn_delay_s: 0.0        # wait this long before each restart
+        nice: 0                     # 0-19, added to the launcher's niceness (nice(1)): a lower CPU
+                                    # priority, e.g. for the avatar build beside the per-frame stream
         when: always                # always | bag (only with --bag) | camera (only without --bag)
                                     # | recorded_body (--bag whose bag has recorded body parameters)
                                     # | estimated_body (no --bag, or a bag without them)
@@ -75,6 +77,12 @@ class ProcessSpec:
     exit_ends_graph: bool = False
     respawn: bool = False
     respawn_delay_s: float = 0.0
+    nice: int = 0
+    """Niceness added to the process (0-19); run as `nice -n N argv...`, see ProcessGraph."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.nice, bool) or not isinstance(self.nice, int) or not 0 <= self.nice <= 19:
+            raise ValueError(f"node {self.name}: nice must be an integer in 0..19, got {self.nice!r}")
 
 
 @dataclass
@@ -87,7 +95,13 @@ class RunResult:
 
 class ProcessGraph:
     """Runs processes, each in its own session, prefixes their output and applies the
-    required / exit_ends_graph rules. Knows nothing about ROS."""
+    required / exit_ends_graph rules. Knows nothing about ROS.
+
+    A spec's `nice` runs it through nice(1), which execs it (the same pid) at the lower priority
+    from its first instruction, so every thread it starts inherits it. Not a preexec_fn calling
+    os.nice: Python documents preexec_fn as unsafe while other threads run (the output pumps here
+    do), and not os.nice inside the node: Linux niceness is per thread, and DDS and torch threads
+    started before that call would keep the normal priority."""
 
     def __init__(self, specs: list[ProcessSpec], env: dict[str, str] | None = None,
                  output: IO[str] | None = None, log_dir: Path | None = None,
@@ -152,7 +166,8 @@ class ProcessGraph:
     def _start_one(self, index: int) -> None:
         spec = self.specs[index]
         restart = bool(self.start_times[spec.name])
-        process = subprocess.Popen(spec.argv, env=self.env, cwd=self.cwd, stdout=subprocess.PIPE,
+        argv = (["nice", "-n", str(spec.nice)] if spec.nice else []) + spec.argv
+        process = subprocess.Popen(argv, env=self.env, cwd=self.cwd, stdout=subprocess.PIPE,
                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                    start_new_session=True)
         self.start_times[spec.name].append(time.monotonic())
@@ -353,7 +368,8 @@ def build_specs(graph: dict, bag: str | None = None, camera_topic: str | None = 
             raise ValueError(f"node {node['name']}: respawn_delay_s must be >= 0, got {respawn_delay_s}")
         specs.append(ProcessSpec(node["name"], argv, required=bool(node.get("required", True)),
                                  exit_ends_graph=bool(node.get("exit_ends_graph", False)),
-                                 respawn=bool(node.get("respawn", False)), respawn_delay_s=respawn_delay_s))
+                                 respawn=bool(node.get("respawn", False)), respawn_delay_s=respawn_delay_s,
+                                 nice=node.get("nice", 0)))
     unknown = set(per_node) - {spec.name for spec in specs}
     if unknown:
         raise ValueError(f"--set names nodes not in the graph: {sorted(unknown)}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 import threading
 import time
@@ -99,6 +100,7 @@ class Diagnostics:
         self._dropped = 0
         self._recent_reasons: deque[str] = deque(maxlen=keep_reasons)
         self._last_error_time = 0.0
+        self._publish_lock = threading.Lock()   # worker threads report too: reports leave in the order taken
         node.create_timer(period_s, self.publish)
 
     @property
@@ -124,15 +126,38 @@ class Diagnostics:
         self.publish()
 
     def publish(self) -> None:
-        values = dict(self._values, dropped=str(self._dropped))
-        for index, reason in enumerate(self._recent_reasons):
-            values[f"recent_drop_{index}"] = reason
-        status = DiagnosticStatus(level=self._level, name=self._node.get_fully_qualified_name(),
-                                  message=self._message, hardware_id="cha_ros",
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self._node.get_clock().now().to_msg()
-        self._publisher.publish(array)
+        with self._publish_lock:
+            values = dict(self._values, dropped=str(self._dropped))
+            for index, reason in enumerate(self._recent_reasons):
+                values[f"recent_drop_{index}"] = reason
+            status = DiagnosticStatus(level=self._level, name=self._node.get_fully_qualified_name(),
+                                      message=self._message, hardware_id="cha_ros",
+                                      values=[KeyValue(key=k, value=v) for k, v in values.items()])
+            array = DiagnosticArray(status=[status])
+            array.header.stamp = self._node.get_clock().now().to_msg()
+            self._publisher.publish(array)
+
+
+class BuildProgress:
+    """The progress callback (cha_core.progress) of a long stage function, reported on /diagnostics.
+
+    Each call sets the status message "building: <stage> <percent> %" and the values `stage`,
+    `step` and `progress` (whole percent, 0-100, rounded down so that 100 means done). It publishes
+    at most once per `period_s` (and always at 100), so a call per SDF chunk or Newton iteration
+    costs a clock read; the 1 Hz report in between repeats the latest value.
+    """
+
+    def __init__(self, diagnostics: Diagnostics, stage: str, period_s: float = 0.25):
+        self._diagnostics, self.stage, self._period_s = diagnostics, stage, period_s
+        self._last_publish = -math.inf
+
+    def __call__(self, step: str, percent: float) -> None:
+        percent = int(min(max(percent, 0.0), 100.0))
+        self._diagnostics.ok(f"building: {self.stage} {percent} %", stage=self.stage, step=step, progress=percent)
+        now = time.monotonic()
+        if percent == 100 or now - self._last_publish >= self._period_s:
+            self._last_publish = now
+            self._diagnostics.publish()
 
 
 def guarded(diagnostics: Diagnostics, what: str, callback: Callable) -> Callable:

@@ -4,8 +4,9 @@ per-vertex skin weights from the nearest body vertex.
 
 A reconstruction takes tens of seconds to minutes on a CPU, so it runs in a worker thread
 (node_tools.LatestWorker): the node keeps validating messages and publishing /diagnostics
-meanwhile. A keyframe set that arrives during a run replaces any set still waiting; the newest
-one runs next, once it has stood `settle_s` unreplaced.
+meanwhile, and its progress there (node_tools.BuildProgress, stage `recon`). A keyframe set that
+arrives during a run replaces any set still waiting; the newest one runs next, once it has stood
+`settle_s` unreplaced.
 """
 from __future__ import annotations
 
@@ -25,8 +26,8 @@ from cha_core.recon.reconstruct import WEIGHTS_DIR, BodyPrior, Reconstructor, ma
 from cha_core.recon.surface import ExtractionConfig
 from cha_core.render import Renderer
 from cha_ros.conversions import KeyframeInputs, keyframe_inputs_from_msg, mesh_to_msg
-from cha_ros.node_tools import (LATCHED, Diagnostics, LatestWorker, declare, declare_config, declare_torch_threads,
-                               guarded, run_node)
+from cha_ros.node_tools import (LATCHED, BuildProgress, Diagnostics, LatestWorker, declare, declare_config,
+                               declare_torch_threads, guarded, run_node)
 
 def shipped_implicit_path(fusion: str) -> Path:
     return WEIGHTS_DIR / ("implicit.pt" if fusion == "attention" else f"implicit_{fusion}.pt")
@@ -90,6 +91,8 @@ class ReconstructorNode(Node):
         inputs, stamp = item
         selected = select_evenly(len(inputs.images), self.max_frames)
         self.diagnostics.ok("reconstructing", busy=True)
+        progress = BuildProgress(self.diagnostics, "recon")
+        progress("keyframes", 0.0)
         log = self.get_logger()
         log.info(f"reconstructing from {len(selected)} of {len(inputs.images)} keyframes, "
                  f"grid {self.reconstructor.extraction.resolution}")
@@ -98,13 +101,9 @@ class ReconstructorNode(Node):
                                 inputs.global_orient[selected], inputs.body_pose[selected], inputs.transl[selected],
                                 self.image_size)
         seconds = {"keyframes": time.perf_counter() - started}
-        log.info(f"step keyframes (body prior renders): {seconds['keyframes']:.2f} s")
-
-        def progress(step: str, step_seconds: float) -> None:
-            log.info(f"step {step}: {step_seconds:.2f} s")
-
         mesh = self.reconstructor.reconstruct(frames, self.body, progress)
         seconds.update(mesh.seconds)
+        log.info("steps: " + ", ".join(f"{step} {value:.2f} s" for step, value in seconds.items()))
         msg = mesh_to_msg(MeshData(vertices=mesh.vertices, faces=mesh.faces, skin_bones=mesh.skin_bones,
                                    skin_weights=mesh.skin_weights), frame_id="canonical", stamp=stamp)
         if self.worker.stopping:

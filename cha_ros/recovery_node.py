@@ -5,7 +5,8 @@ C = L × K edge collapse, recovers its rest state by static equilibrium on the i
 (and the avatar store, which saves it) take it.
 
 Topics: sub `segmented_avatar` (cha_msgs/AvatarModel, latched); pub `avatar` (cha_msgs/AvatarModel,
-latched). Per garment: vertices, wrinkle energy before/after and seconds on /diagnostics.
+latched). Per garment: vertices, wrinkle energy before/after and seconds on /diagnostics, and the
+progress of a run while it works (node_tools.BuildProgress, stage `recovery`).
 """
 from __future__ import annotations
 
@@ -18,8 +19,8 @@ from rclpy.node import Node
 from cha_core.avatar import Avatar
 from cha_core.recovery.rest_state import AvatarRecoveryConfig, recover_avatar
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg
-from cha_ros.node_tools import (LATCHED, Diagnostics, LatestWorker, declare, declare_config, declare_torch_threads,
-                               guarded, run_node)
+from cha_ros.node_tools import (LATCHED, BuildProgress, Diagnostics, LatestWorker, declare, declare_config,
+                               declare_torch_threads, guarded, run_node)
 
 
 class RecoveryNode(Node):
@@ -50,10 +51,12 @@ class RecoveryNode(Node):
     def recover(self, _, item: tuple[Avatar, object]) -> None:
         avatar, stamp = item
         self.diagnostics.ok("recovering", busy=True)
+        progress = BuildProgress(self.diagnostics, "recovery")
+        progress("start", 0.0)
         log = self.get_logger()
         log.info(f"recovering the rest state of {len(avatar.garments)} garments of {avatar.avatar_id}")
         started = time.perf_counter()
-        rested, reports = recover_avatar(avatar, self.config)
+        rested, reports = recover_avatar(avatar, self.config, progress)
         if self.worker.stopping:
             return
         self.publisher.publish(avatar_to_msg(rested, stamp, self.frame_id))

@@ -7,7 +7,8 @@ templates), plus the labelled canonical mesh for viewers.
 
 Topics: sub `keyframes` (cha_msgs/KeyframeSet, latched), `canonical_mesh` (cha_msgs/TriangleMesh,
 latched); pub `segmented_avatar` (cha_msgs/AvatarModel, latched), `labelled_mesh`
-(cha_msgs/TriangleMesh with labels + class_names, latched). Seconds per step on /diagnostics.
+(cha_msgs/TriangleMesh with labels + class_names, latched). Seconds per step on /diagnostics, and
+the progress of a run while it works (node_tools.BuildProgress, stage `separation`).
 Each separation gets a new avatar id `<avatar_id_prefix>-<n>` (version 1), so edits of one
 avatar (version + 1) never collide with the next reconstruction.
 """
@@ -29,8 +30,8 @@ from cha_core.separation.segmentation import DEFAULT_WEIGHTS, Segmenter
 from cha_core.separation.separate import SeparationConfig, keyframes_from_arrays, separate_clothing
 from cha_core.render import SEMANTIC_CLASSES, Renderer
 from cha_ros.conversions import KeyframeInputs, avatar_to_msg, keyframe_inputs_from_msg, mesh_from_msg, mesh_to_msg, stamp_to_ns
-from cha_ros.node_tools import (LATCHED, Diagnostics, LatestWorker, declare, declare_config, declare_torch_threads,
-                               guarded, run_node)
+from cha_ros.node_tools import (LATCHED, BuildProgress, Diagnostics, LatestWorker, declare, declare_config,
+                               declare_torch_threads, guarded, run_node)
 
 
 class SegmenterNode(Node):
@@ -98,13 +99,15 @@ class SegmenterNode(Node):
     def separate(self, renderer: Renderer, item: tuple[MeshData, KeyframeInputs, object]) -> None:
         mesh, inputs, stamp = item
         self.diagnostics.ok("separating", busy=True)
+        progress = BuildProgress(self.diagnostics, "separation")
+        progress("start", 0.0)
         log = self.get_logger()
         log.info(f"separating garments of a {len(mesh.vertices)}-vertex canonical mesh over {len(inputs.images)} keyframes")
         started = time.perf_counter()
         keyframes = keyframes_from_arrays(inputs.images, inputs.cameras, inputs.global_orient, inputs.body_pose,
                                           inputs.transl)
         result = separate_clothing(self.body_avatar, mesh.vertices, mesh.faces, keyframes, self.segmenter,
-                                   renderer, self.config)
+                                   renderer, self.config, progress)
         if self.worker.stopping:
             return
         self.separations += 1

@@ -45,19 +45,24 @@ nodes:
   - name: frame_selector
     module: cha_ros.selection_node
 
-  # The person's body model fit (its shape; the file's garments are not used).
+  # The avatar build (reconstructor, segmenter, recovery) runs at nice 10, so that it cannot
+  # starve the per-frame stream (hps, dynamics, viewer). body_avatar: the person's body model
+  # fit (its shape; the file's garments are not used).
   - name: reconstructor
     module: cha_ros.recon_node
+    nice: 10
     params:
       body_avatar: bags/demo_avatar.npz
 
   - name: segmenter
     module: cha_ros.separation_node
+    nice: 10
     params:
       body_avatar: bags/demo_avatar.npz
 
   - name: recovery
     module: cha_ros.recovery_node
+    nice: 10
 
   # Saves every new avatar (and applies /avatar_edit commands to it).
   - name: avatar_store

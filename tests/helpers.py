@@ -1,5 +1,6 @@
 """Helpers shared by several test files (fixtures live in conftest.py): the repository's paths,
-spinning an executor until a condition holds, small avatars and a demo keyframe set."""
+spinning an executor until a condition holds, small avatars, a demo keyframe set and a recorder
+of progress reports."""
 from __future__ import annotations
 
 import time
@@ -25,6 +26,35 @@ def spin_until(executor, predicate, timeout: float = 10.0) -> bool:
             return True
         executor.spin_once(timeout_sec=0.02)
     return predicate()
+
+
+class ProgressLog(list):
+    """A cha_core.progress callback that keeps every (step, percent) call."""
+
+    def __call__(self, step: str, percent: float) -> None:
+        self.append((step, percent))
+
+    @property
+    def steps(self) -> list[str]:
+        """Step names in the order they first reported."""
+        return list(dict.fromkeys(step for step, _ in self))
+
+    @property
+    def percents(self) -> list[float]:
+        return [percent for _, percent in self]
+
+
+def published_progress(statuses, stage: str) -> list[int]:
+    """The `progress` values (percent) of a build stage in /diagnostics statuses given as
+    (level, message, {key: value}), in the order they were received."""
+    return [int(values["progress"]) for _, _, values in statuses if values.get("stage") == stage]
+
+
+def is_monotone_to_100(percents) -> bool:
+    """Never decreasing, within [0, 100], and 100 at the end."""
+    percents = list(percents)
+    return (bool(percents) and all(0.0 <= p <= 100.0 for p in percents) and percents[-1] == 100.0
+            and all(b >= a for a, b in zip(percents, percents[1:])))
 
 
 SHOULDER, ELBOW, WRIST = 0.0, 0.30, 0.55

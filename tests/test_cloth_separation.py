@@ -19,6 +19,7 @@ from cha_core.garments import GarmentBody, make_garment
 from cha_core.garments.geometry import SurfaceQuery
 from cha_core.garments.templates import MIN_CLEARANCE_M
 from cha_core.render import CLASS_IDS, Renderer
+from helpers import ProgressLog, is_monotone_to_100
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -47,7 +48,12 @@ def subject():
 
 
 @pytest.fixture(scope="module")
-def separated(subject):
+def separation_progress():
+    return ProgressLog()
+
+
+@pytest.fixture(scope="module")
+def separated(subject, separation_progress):
     """separate_clothing on the subject's merged canonical mesh, seen in the A-pose from 4 orbit views."""
     params = a_pose_params()
     body, garments = AvatarPoser(subject.avatar).pose(params)
@@ -59,7 +65,7 @@ def separated(subject):
             keyframes.append(Keyframe(output.rgb, camera, params))
             label_maps.append(output.labels)
         result = separate_clothing(subject.avatar, subject.canonical_vertices(), subject.merged_faces(), keyframes,
-                                   LabelMapSegmenter(label_maps), renderer)
+                                   LabelMapSegmenter(label_maps), renderer, progress=separation_progress)
     return result
 
 
@@ -83,6 +89,15 @@ def test_separation_finds_the_typed_layered_garments(subject, separated):
         assert np.mean(to_found < 0.01) > 0.85, garment.name     # and most of it was found
         np.testing.assert_allclose(garment.mesh.skin_weights.sum(axis=1), 1.0, atol=1e-5)
     assert set(separated.seconds) == {"skin", "segment", "classify", "inner_body", "garments"}
+
+
+def test_separation_reports_its_progress_after_each_step_and_garment(separated, separation_progress):
+    assert separation_progress.steps == ["skin", "segment", "classify", "inner_body", "garments"]
+    assert is_monotone_to_100(separation_progress.percents)
+    garment_reports = [percent for step, percent in separation_progress if step == "garments"]
+    assert len(garment_reports) == len(separated.regions) + 1 == 3
+    assert [percent for _, percent in separation_progress[:4]] == [13.0, 17.0, 21.0, 88.0]
+    assert garment_reports == pytest.approx([94.0, 100.0, 100.0])
 
 
 def test_separation_builds_a_closed_skinned_inner_body(subject, separated):
@@ -143,8 +158,16 @@ def test_recovery_stage_smooths_remeshes_and_clears_the_body(subject):
     separated = replace(avatar, garments=[avatar.garments[0],
                                           replace(tshirt, mesh=replace(tshirt.mesh, vertices=wrinkled.astype(np.float32)))])
     config = AvatarRecoveryConfig(recovery=RecoveryConfig(max_iterations=25), target_vertex_count=900)
-    rested, reports = recover_avatar(separated, config)
+    progress = ProgressLog()
+    rested, reports = recover_avatar(separated, config, progress)
     names = [g.name for g in avatar.garments]
+    # inner layer first, each garment half of the run; a report per Newton iteration and one at its end
+    order = [g.name for g in sorted(avatar.garments, key=lambda g: g.layer)]
+    assert progress.steps == [f"{name}: {step}" for name in order for step in ("remesh", "recovery", "push_out")]
+    assert is_monotone_to_100(progress.percents)
+    assert (f"{order[0]}: push_out", 50.0) in progress
+    iterations = {name: sum(step == f"{name}: recovery" for step, _ in progress) for name in order}
+    assert iterations == {report.name: report.iterations + 1 for report in reports}
     assert [g.name for g in rested.garments] == names and [r.name for r in reports] == names
     body = GarmentBody.from_avatar(avatar)
     for garment, report in zip(rested.garments, reports):

@@ -150,6 +150,29 @@ def test_respawn_is_read_from_the_graph_file():
         build_specs({"nodes": [{"name": "a", "module": "m", "respawn": True, "respawn_delay_s": -1}]})
 
 
+def test_nice_lowers_the_priority_of_the_node_and_its_threads_and_bad_values_name_the_node():
+    graph = {"nodes": [{"name": "builder", "module": "m", "nice": 10}, {"name": "stream", "module": "m"}]}
+    builder, stream = build_specs(graph)
+    assert (builder.nice, stream.nice) == (10, 0)
+    for bad in (-1, 20, 2.5, "10", True):
+        with pytest.raises(ValueError, match=r"node builder: nice must be an integer in 0\.\.19"):
+            build_specs({"nodes": [{"name": "builder", "module": "m", "nice": bad}]})
+    report = ("import os, threading; thread = threading.Thread(target=lambda: print('thread', "
+              "os.getpriority(os.PRIO_PROCESS, threading.get_native_id()), flush=True)); thread.start(); "
+              "thread.join(); print('main', os.nice(0), 'pid', os.getpid(), flush=True)")
+    output = io.StringIO()
+    graph = ProcessGraph([python_process("niced", report, nice=10, exit_ends_graph=True),
+                          python_process("plain", report, required=False)], output=output, colour=False, grace_s=0.5)
+    result = graph.run(timeout_s=30)
+    assert result.exit_code == 0
+    expected = min(os.nice(0) + 10, 19)   # added to the launcher's own niceness (tests may run niced)
+    lines = output.getvalue().splitlines()
+    assert f"[niced] thread {expected}" in lines and f"[plain] thread {os.nice(0)}" in lines
+    main_line = next(line for line in lines if line.startswith("[niced] main"))
+    assert main_line.split()[2] == str(expected)
+    assert main_line.split()[4] == str(graph.processes["niced"].pid)   # nice(1) execs: the same process
+
+
 def test_a_process_ignoring_sigint_is_stopped_by_sigterm():
     deaf = ("import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
             "print('ignoring', flush=True); time.sleep(60)")

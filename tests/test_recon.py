@@ -14,6 +14,7 @@ from cha_core.recon.projection import project, sample_bilinear, scale_intrinsics
 from cha_core.recon.skinning import BodySkinWeights, blend_transforms, skin_points, unskin_points
 from cha_core.recon.surface import ExtractionConfig, extract_surface, signed_volume
 from cha_core.render import orbit_camera
+from helpers import ProgressLog, is_monotone_to_100
 
 
 def _chain_skeleton() -> Skeleton:
@@ -151,7 +152,12 @@ def test_coarse_to_fine_marching_cubes_recovers_a_sphere():
         calls.append(len(points))
         return np.linalg.norm(points - centre, axis=1) - radius
 
-    surface = extract_surface(sdf, centre - 0.4, centre + 0.4, ExtractionConfig(resolution=128, coarse=16))
+    progress = ProgressLog()
+    surface = extract_surface(sdf, centre - 0.4, centre + 0.4, ExtractionConfig(resolution=128, coarse=16),
+                              progress)
+    # one report per SDF chunk (one per call here) and one after marching cubes
+    assert progress.steps == ["surface"] and len(progress) == len(calls) + 1 and is_monotone_to_100(progress.percents)
+    assert progress[-2][1] == pytest.approx(95.0)       # the SDF evaluations done, 5 % left for marching cubes
     radii = np.linalg.norm(surface.vertices - centre, axis=1)
     assert abs(radii.mean() - radius) < 2e-4 and np.abs(radii - radius).max() < 2e-3
     assert surface.evaluations == sum(calls) < 0.15 * surface.dense_evaluations

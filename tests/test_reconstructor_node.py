@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 
-from helpers import REPO, demo_keyframe_set, spin_until  # noqa: E402
+from helpers import REPO, demo_keyframe_set, is_monotone_to_100, published_progress, spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -100,6 +100,9 @@ def test_reconstructs_a_closed_mesh_around_the_clothed_body_and_drops_bad_sets(r
     assert set(STEPS) <= {key[len("seconds_"):] for key in timing if key.startswith("seconds_")}
     assert all(float(timing[f"seconds_{step}"]) >= 0.0 for step in STEPS)
     assert timing["frames_used"] == "3" and timing["dropped"] == "4"
+    progress = published_progress(probe.diagnostics, "recon")
+    assert progress[0] == 0 and is_monotone_to_100(progress) and len(set(progress)) >= 3
+    assert timing["stage"] == "recon" and timing["progress"] == "100"
 
 
 def test_a_newer_set_during_a_run_runs_next_and_replaces_a_waiting_one(rclpy_context, executor, one_torch_thread):

@@ -13,14 +13,14 @@ import pytest
 import trimesh
 
 
-from helpers import REPO, demo_keyframe_set, spin_until  # noqa: E402
+from helpers import REPO, demo_keyframe_set, is_monotone_to_100, published_progress, spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from cha_core.avatar import MeshData, load_avatar  # noqa: E402
 from cha_ros.conversions import avatar_from_msg, avatar_to_msg, get_message, mesh_from_msg, mesh_to_msg  # noqa: E402
-from cha_ros.node_tools import LATCHED, LatestWorker  # noqa: E402
+from cha_ros.node_tools import LATCHED, BuildProgress, Diagnostics, LatestWorker  # noqa: E402
 from cha_ros.recovery_node import RecoveryNode  # noqa: E402
 from cha_ros.separation_node import SegmenterNode  # noqa: E402
 
@@ -103,6 +103,26 @@ def test_latest_worker_runs_the_newest_item_after_it_settles_and_survives_errors
         LatestWorker("bad", work, errors.append, settle_s=-1.0)
 
 
+def test_build_progress_reports_on_diagnostics_at_most_four_times_a_second_and_always_at_100(rclpy_context,
+                                                                                             executor):
+    node = Node("builder", context=rclpy_context)
+    executor.add_node(node)
+    probe = Probe(rclpy_context, executor, "builder")
+    progress = BuildProgress(Diagnostics(node), "recon")
+    assert spin_until(executor, lambda: probe.node.count_publishers("/diagnostics") > 0
+                      and node.count_subscribers("/diagnostics") > 0)
+    progress("normals", 0.0)        # published at once
+    progress("surface", 40.7)       # within 0.25 s of the last report: kept for the next one
+    progress("skinning", 100.0)     # the end is always published
+    assert spin_until(executor, lambda: len(probe.diagnostics) >= 2)
+    (_, first, first_values), (_, last, last_values) = probe.diagnostics[:2]
+    assert (first, first_values["step"], first_values["progress"]) == ("building: recon 0 %", "normals", "0")
+    assert (last, last_values["stage"], last_values["progress"]) == ("building: recon 100 %", "recon", "100")
+    progress("surface", 99.9)       # rounded down: 100 means done
+    assert spin_until(executor, lambda: any(message == "building: recon 99 %" for _, message, _ in probe.diagnostics),
+                      timeout=3.0)   # the 1 Hz report
+
+
 def test_segmenter_pairs_the_mesh_with_its_keyframes_and_drops_bad_meshes(rclpy_context, executor, one_torch_thread):
     probe = Probe(rclpy_context, executor, "segmenter")
     keyframes = probe.publisher("keyframes", KeyframeSet)
@@ -144,6 +164,7 @@ def test_segmenter_pairs_the_mesh_with_its_keyframes_and_drops_bad_meshes(rclpy_
     assert labelled.labels.shape == (len(mesh.vertices),) and "upper_garment" in labelled.class_names
     assert spin_until(executor, lambda: any(values.get("separations") == "1" and "seconds_inner_body" in values
                                             for _, _, values in probe.diagnostics))
+    assert is_monotone_to_100(published_progress(probe.diagnostics, "separation"))
 
 
 def test_recovery_node_rests_the_garments_within_the_budget_and_drops_bad_avatars(rclpy_context, executor,
@@ -177,3 +198,7 @@ def test_recovery_node_rests_the_garments_within_the_budget_and_drops_bad_avatar
     assert spin_until(executor, lambda: any(values.get("recoveries") == "1" for _, _, values in probe.diagnostics))
     values = next(values for _, _, values in reversed(probe.diagnostics) if values.get("recoveries") == "1")
     assert all(f"{g.name}_wrinkle_energy_removed" in values for g in avatar.garments)
+    # the run's progress, from 0 to 100 (8 Newton iterations per garment, throttled to 4 reports a second)
+    progress = published_progress(probe.diagnostics, "recovery")
+    assert progress[0] == 0 and is_monotone_to_100(progress) and len(set(progress)) >= 3
+    assert values["progress"] == "100"

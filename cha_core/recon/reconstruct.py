@@ -11,13 +11,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
 from cha_core.avatar.model import Avatar
 from cha_core.physics.checks import check_finite
+from cha_core.progress import Progress, report, within
 from cha_core.recon.frames import KeyframeBatch, render_body_prior, resize_images, scaled_camera
 from cha_core.recon.groundtruth import BodyDistance
 from cha_core.recon.model import ImplicitReconstructor, NormalNet, body_sdf_feature, load_implicit, load_normal_net
@@ -103,17 +103,10 @@ def make_keyframes(renderer: Renderer, body: BodyPrior, images: np.ndarray, came
     return frames
 
 
-class _StepTimes(dict):
-    """Seconds per step that reports each step to an optional progress callback as it is set."""
-
-    def __init__(self, progress: Callable[[str, float], None] | None):
-        super().__init__()
-        self.progress = progress
-
-    def __setitem__(self, step: str, value: float) -> None:
-        super().__setitem__(step, value)
-        if self.progress is not None:
-            self.progress(step, value)
+RECON_PROGRESS = {"normals": (0.0, 5.0), "image_features": (5.0, 6.0), "surface": (6.0, 99.0),
+                  "skinning": (99.0, 100.0)}
+"""Share (percent range) of each step in Reconstructor.reconstruct's progress reports: the surface
+took 8.0 of 8.4 s on five demo keyframes at a 128 grid (normals 0.34 s, the rest 0.04 s)."""
 
 
 class Reconstructor:
@@ -149,27 +142,35 @@ class Reconstructor:
                                         torch.from_numpy(np.sign(distance).astype(np.float32)))
             return self.implicit(tensor, weights, body_sdf, frames, image_features).double().numpy()
 
-    def reconstruct(self, frames: KeyframeBatch, body: BodyPrior,
-                    progress: Callable[[str, float], None] | None = None) -> ReconstructedMesh:
-        """progress(step, seconds) is called after each step (normals, image_features, surface, skinning)."""
+    def reconstruct(self, frames: KeyframeBatch, body: BodyPrior, progress: Progress | None = None
+                    ) -> ReconstructedMesh:
+        """The canonical mesh of `frames` around `body`; progress (cha_core.progress) after each
+        frame's normals, each chunk of SDF points and each step (shares: RECON_PROGRESS)."""
         frames.validate()
-        seconds = _StepTimes(progress)
+        seconds: dict[str, float] = {}
         started = time.perf_counter()
         with torch.no_grad():
             if frames.normal is None:
-                frames.normal = self.normal_net.predict(frames)
+                normals = within(progress, *RECON_PROGRESS["normals"])
+                predicted = []
+                for index in range(frames.count):
+                    predicted.append(self.normal_net.predict(frames.select([index])))
+                    report(normals, "normals", 100.0 * (index + 1) / frames.count)
+                frames.normal = torch.cat(predicted)
             seconds["normals"] = time.perf_counter() - started
             started = time.perf_counter()
             image_features = self.implicit.image_features(frames)
         seconds["image_features"] = time.perf_counter() - started
+        report(progress, "image_features", RECON_PROGRESS["image_features"][1])
         started = time.perf_counter()
         low = body.vertices.min(axis=0) - self.padding
         high = body.vertices.max(axis=0) + self.padding
         surface = extract_surface(lambda points: self.canonical_sdf(points, body, frames, image_features),
-                                  low, high, self.extraction)
+                                  low, high, self.extraction, within(progress, *RECON_PROGRESS["surface"]))
         seconds["surface"] = time.perf_counter() - started
         started = time.perf_counter()
         nearest = body.skin.nearest(surface.vertices)
         seconds["skinning"] = time.perf_counter() - started
+        report(progress, "skinning", 100.0)
         return ReconstructedMesh(surface.vertices.astype(np.float32), surface.faces, body.skin_bones[nearest],
-                                 body.skin_weights[nearest], dict(seconds), surface.evaluations)
+                                 body.skin_weights[nearest], seconds, surface.evaluations)

@@ -6,6 +6,11 @@ nodes whose upsampled |SDF| lies within `band` coarse-cell diagonals of zero are
 again; elsewhere the upsampled value keeps the right sign (an SDF changes by at most one
 cell diagonal across a cell). Boundary nodes are forced outside, so marching cubes
 (scikit-image) returns a closed surface; the largest connected component is kept.
+
+Each refinement band is half as wide as the one before at twice the node density per axis, so it
+holds about four times the nodes: progress reports weigh grid level k by 4^k (on the demo
+keyframes the three levels of a 128 grid held 8 %, 16 % and 76 % of the evaluations; the weights
+give 5 %, 19 % and 76 %).
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ from skimage.measure import marching_cubes
 
 from cha_core.config import setting
 from cha_core.physics.checks import check_finite
+from cha_core.progress import Progress, report
 
 
 @dataclass(frozen=True)
@@ -74,19 +80,33 @@ def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return vertices[used], remap[keep_faces]
 
 
+_MARCHING_CUBES_PERCENT = 5.0
+"""Share of a progress report left for marching cubes and the component search (after the SDF)."""
+
+
 def extract_surface(sdf: Callable[[np.ndarray], np.ndarray], low: np.ndarray, high: np.ndarray,
-                    config: ExtractionConfig = ExtractionConfig()) -> ExtractedSurface:
+                    config: ExtractionConfig = ExtractionConfig(), progress: Progress | None = None
+                    ) -> ExtractedSurface:
     """Zero level set of `sdf` (points (N, 3) float64 -> (N,) metres, negative inside) in the
-    box [low, high]; raises ValueError if the SDF is non-finite or has no zero crossing."""
+    box [low, high]; raises ValueError if the SDF is non-finite or has no zero crossing.
+    progress (cha_core.progress): step "surface", after every chunk of SDF points."""
     config.validate()
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     check_finite("box", np.concatenate([low, high]))
     if low.shape != (3,) or high.shape != (3,) or np.any(high <= low):
         raise ValueError(f"need a box with low < high, got {low} and {high}")
+    levels = (config.resolution // config.coarse).bit_length() - 1
+    level_weights = 4.0 ** np.arange(levels + 1)
+    level_starts = np.concatenate([[0.0], np.cumsum(level_weights)]) / level_weights.sum() * (
+        100.0 - _MARCHING_CUBES_PERCENT)
 
-    def evaluate(points: np.ndarray) -> np.ndarray:
-        values = np.concatenate([np.asarray(sdf(points[start:start + config.chunk]), np.float64)
-                                 for start in range(0, len(points), config.chunk)]) if len(points) else np.zeros(0)
+    def evaluate(points: np.ndarray, level: int) -> np.ndarray:
+        chunks = []
+        for start in range(0, len(points), config.chunk):
+            chunks.append(np.asarray(sdf(points[start:start + config.chunk]), np.float64))
+            done = min(start + config.chunk, len(points)) / len(points)
+            report(progress, "surface", level_starts[level] + done * (level_starts[level + 1] - level_starts[level]))
+        values = np.concatenate(chunks) if chunks else np.zeros(0)
         if values.shape != (len(points),):
             raise ValueError(f"sdf returned {values.shape} for {len(points)} points")
         check_finite("sdf values", values)
@@ -95,16 +115,16 @@ def extract_surface(sdf: Callable[[np.ndarray], np.ndarray], low: np.ndarray, hi
     cells = config.coarse
     spacing = (high - low) / cells
     index = np.stack(np.meshgrid(*[np.arange(cells + 1)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    values = evaluate(_grid_points(low, spacing, index)).reshape((cells + 1,) * 3)
+    values = evaluate(_grid_points(low, spacing, index), 0).reshape((cells + 1,) * 3)
     evaluations = values.size
-    while cells < config.resolution:
+    for level in range(1, levels + 1):
         band = config.band * float(np.linalg.norm(spacing))
         cells *= 2
         spacing = (high - low) / cells
         upsampled = functional.interpolate(torch.from_numpy(values)[None, None], size=(cells + 1,) * 3,
                                            mode="trilinear", align_corners=True)[0, 0].numpy()
         active = np.argwhere(np.abs(upsampled) < band)
-        upsampled[tuple(active.T)] = evaluate(_grid_points(low, spacing, active))
+        upsampled[tuple(active.T)] = evaluate(_grid_points(low, spacing, active), level)
         evaluations += len(active)
         values = upsampled
     if not (values.min() < 0.0 < values.max()):
@@ -117,6 +137,7 @@ def extract_surface(sdf: Callable[[np.ndarray], np.ndarray], low: np.ndarray, hi
             values[tuple(face)] = np.maximum(values[tuple(face)], outside)
     vertices, faces, _, _ = marching_cubes(values, level=0.0, spacing=tuple(spacing))
     vertices, faces = largest_component(vertices + low, faces.astype(np.int64))
+    report(progress, "surface", 100.0)
     return ExtractedSurface(vertices, faces, evaluations, (config.resolution + 1) ** 3)
 
 

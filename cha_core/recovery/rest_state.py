@@ -58,6 +58,7 @@ from cha_core.physics.solver import HessianPattern
 from cha_core.physics.strain import strain_energy
 from cha_core.physics.topology import ClothTopology
 from cha_core.config import setting
+from cha_core.progress import Progress, report, within
 
 
 @dataclass(frozen=True)
@@ -289,7 +290,7 @@ class _StaticProblem:
 
 def recover_rest_state(vertices: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray,
                        body_faces: np.ndarray, config: RecoveryConfig | None = None,
-                       pinned: np.ndarray | None = None) -> RecoveryResult:
+                       pinned: np.ndarray | None = None, progress: Progress | None = None) -> RecoveryResult:
     """Static recovery of one reconstructed garment against its inner body.
 
     Args:
@@ -300,6 +301,8 @@ def recover_rest_state(vertices: np.ndarray, faces: np.ndarray, body_vertices: n
         pinned: (V,) bool, input vertices held where they are (e.g. the rim of a garment cut out
             of a scan, which nothing else would hold up); cleaning keeps a vertex pinned when its
             nearest input vertex was.
+        progress: cha_core.progress callback, step "recovery", after each Newton iteration (as a
+            share of max_iterations; 100 when the iterations end).
     Returns:
         RecoveryResult on the cleaned mesh.
     Raises:
@@ -341,10 +344,12 @@ def recover_rest_state(vertices: np.ndarray, faces: np.ndarray, body_vertices: n
             break
         step = _line_search(problem, x, problem.newton_direction(x, gradient), energy, gradient)
         iterations += 1
+        report(progress, "recovery", 100.0 * iterations / config.max_iterations)
         if step is None:
             break
         x, new_energy = step
         stalled = energy - new_energy <= config.energy_rtol * abs(energy)
+    report(progress, "recovery", 100.0)
     recovered = x[0].numpy()
     if not np.isfinite(recovered).all():
         raise FloatingPointError("static recovery produced non-finite positions")
@@ -357,17 +362,18 @@ def recover_rest_state(vertices: np.ndarray, faces: np.ndarray, body_vertices: n
 
 def recover_garment(garment: GarmentData, body_vertices: np.ndarray, body_faces: np.ndarray,
                     config: RecoveryConfig | None = None, remesh: EdgeCollapseConfig | None = None,
-                    pinned: np.ndarray | None = None) -> tuple[GarmentData, RecoveryResult]:
+                    pinned: np.ndarray | None = None, progress: Progress | None = None
+                    ) -> tuple[GarmentData, RecoveryResult]:
     """Recover a garment's rest state with its own material, then optionally remesh it by
     C = L × K edge collapse (uniform density for the dynamics stage).
 
     The returned GarmentData keeps the name, type, layer and material; its mesh is the recovered
     (and remeshed) rest state with fresh normals, and skin weights and labels carried over from
-    each output vertex's source input vertex. Shapes and errors as recover_rest_state.
+    each output vertex's source input vertex. Shapes, errors and progress as recover_rest_state.
     """
     config = replace(config or RecoveryConfig(), material=garment.material())
     result = recover_rest_state(garment.mesh.vertices, garment.mesh.faces, body_vertices, body_faces,
-                                config, pinned)
+                                config, pinned, progress)
     vertices, faces, source = result.vertices, result.faces, result.source_vertex
     if remesh is not None:
         collapsed = collapse_edges(vertices, faces, remesh)
@@ -441,14 +447,22 @@ class GarmentRecoveryReport:
     recovery_seconds: float
 
 
-def recover_avatar(avatar: Avatar, config: AvatarRecoveryConfig = AvatarRecoveryConfig()
-                   ) -> tuple[Avatar, list[GarmentRecoveryReport]]:
+GARMENT_PROGRESS = {"remesh": 12.0, "recovery": 92.0, "push_out": 100.0}
+"""Percent of a garment's share of recover_avatar's progress done after each of its steps (each
+garment an equal share): the demo T-shirt and pants took 1.5 s remeshing, 7-10 s of recovery and
+about 1 s pushing out and re-skinning each."""
+
+
+def recover_avatar(avatar: Avatar, config: AvatarRecoveryConfig = AvatarRecoveryConfig(),
+                   progress: Progress | None = None) -> tuple[Avatar, list[GarmentRecoveryReport]]:
     """Rest-state templates of every garment of a separated avatar (inner layers first).
 
     Each garment is remeshed (AvatarRecoveryConfig), recovered against the avatar's inner body
     with its own material, pushed out to the template clearance from the body and the layers
     under it, and re-skinned from the inner body. Returns a new Avatar (same id and version,
     the body unchanged) and one report per garment, in the avatar's garment order.
+    progress: cha_core.progress callback, steps "<garment>: remesh|recovery|push_out" (GARMENT_PROGRESS),
+    during the recovery after each Newton iteration.
     """
     config.validate()
     avatar.validate()
@@ -458,7 +472,9 @@ def recover_avatar(avatar: Avatar, config: AvatarRecoveryConfig = AvatarRecovery
               if config.target_vertex_count else None)
     recovered_garments: list[GarmentData] = []
     reports = []
-    for garment in sorted(avatar.garments, key=lambda item: item.layer):
+    share = 100.0 / len(avatar.garments) if avatar.garments else 100.0
+    for done, garment in enumerate(sorted(avatar.garments, key=lambda item: item.layer)):
+        garment_progress = within(progress, done * share, (done + 1) * share)
         count = len(garment.mesh.vertices)
         needs_remesh = remesh is not None and count > config.target_vertex_count
         started = time.perf_counter()
@@ -466,11 +482,15 @@ def recover_avatar(avatar: Avatar, config: AvatarRecoveryConfig = AvatarRecovery
             collapsed = collapse_edges(garment.mesh.vertices, garment.mesh.faces, remesh)
             garment = reskin_garment(garment, body, collapsed.vertices, collapsed.faces)
         remesh_seconds = time.perf_counter() - started
+        report(garment_progress, f"{garment.name}: remesh", GARMENT_PROGRESS["remesh"])
         rested, result = recover_garment(garment, body_vertices, body_faces, config.recovery,
-                                         remesh if needs_remesh and not config.remesh_first else None)
+                                         remesh if needs_remesh and not config.remesh_first else None,
+                                         progress=within(garment_progress, GARMENT_PROGRESS["remesh"],
+                                                         GARMENT_PROGRESS["recovery"], f"{garment.name}: recovery"))
         inner = [item for item in recovered_garments if item.layer < garment.layer]
         vertices = push_out_of_body(body, rested.mesh.vertices, rested.mesh.faces, inner)
         recovered_garments.append(reskin_garment(rested, body, vertices, rested.mesh.faces))
+        report(garment_progress, f"{garment.name}: push_out", GARMENT_PROGRESS["push_out"])
         reports.append(GarmentRecoveryReport(garment.name, count, len(vertices), result.wrinkle_energy_before,
                                              result.wrinkle_energy_after, result.iterations, result.converged,
                                              remesh_seconds, 1e-3 * result.ms))

@@ -39,7 +39,12 @@ from cha_core.garments import GarmentBody, transfer_skin_weights
 from cha_core.garments.geometry import boundary_loops, vertex_normals
 from cha_core.avatar.materials import resolve_material
 from cha_core.garments.templates import garment_with_material
+from cha_core.progress import Progress, report, within
 from cha_core.render import SEMANTIC_CLASSES, Camera, Renderer
+
+SEPARATION_PROGRESS = {"skin": 13.0, "segment": 17.0, "classify": 21.0, "inner_body": 88.0, "garments": 100.0}
+"""Percent done after each step in separate_clothing's progress reports (garments: in equal parts
+per garment): on the demo mesh with five keyframes the steps took 0.74, 0.22, 0.22, 3.7 and 0.67 s."""
 
 
 @dataclass
@@ -135,7 +140,8 @@ def keyframes_from_arrays(images: np.ndarray, cameras: list[Camera], global_orie
 
 def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarray, keyframes: list[Keyframe],
                       segmenter: Segmenter, renderer: Renderer | None = None,
-                      config: SeparationConfig = SeparationConfig()) -> SeparationResult:
+                      config: SeparationConfig = SeparationConfig(), progress: Progress | None = None
+                      ) -> SeparationResult:
     """Inner body and garments of a reconstructed canonical mesh.
 
     Args:
@@ -145,6 +151,7 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
         keyframes: the frames the mesh was reconstructed from (at least one).
         segmenter: the 2D clothing segmentation network.
         renderer: a Renderer to reuse for the visibility tests (one is made otherwise).
+        progress: cha_core.progress callback, after each step and each garment (SEPARATION_PROGRESS).
     Returns:
         SeparationResult; avatar.garments is empty when no garment class was found.
     """
@@ -162,11 +169,13 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
     skinned = skin_canonical_mesh(body_only, vertices, faces)
     posed = pose_into_keyframes(skinned, [keyframe.params for keyframe in keyframes])
     seconds["skin"] = time.perf_counter() - started
+    report(progress, "skin", SEPARATION_PROGRESS["skin"])
 
     started = time.perf_counter()
     boxes = [projected_box(points, keyframe.camera) for points, keyframe in zip(posed, keyframes)]
     probabilities = segmenter.predict_batch([keyframe.rgb for keyframe in keyframes], boxes)
     seconds["segment"] = time.perf_counter() - started
+    report(progress, "segment", SEPARATION_PROGRESS["segment"])
 
     started = time.perf_counter()
     views = [KeyframeView(points, keyframe.camera, probability)
@@ -175,15 +184,18 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
     labels = label_vertices(scores, weights, vertices, faces, config.classify)
     regions = garment_regions(vertices, faces, labels, min_component_faces=config.min_component_faces)
     seconds["classify"] = time.perf_counter() - started
+    report(progress, "classify", SEPARATION_PROGRESS["classify"])
 
     started = time.perf_counter()
     inner = build_inner_body(body_only, vertices, faces, labels, config.inner_body)
     seconds["inner_body"] = time.perf_counter() - started
+    report(progress, "inner_body", SEPARATION_PROGRESS["inner_body"])
 
     started = time.perf_counter()
     body = GarmentBody.from_avatar(body_only)
     garments = []
-    for region in regions:
+    garment_progress = within(progress, SEPARATION_PROGRESS["inner_body"], SEPARATION_PROGRESS["garments"])
+    for done, region in enumerate(regions, start=1):
         garment_type = garment_type_of(region, body, config)
         region_vertices = np.asarray(region.mesh.vertices, np.float64)
         region_faces = np.asarray(region.mesh.faces, np.int64)
@@ -194,7 +206,9 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
                         class_names=list(SEMANTIC_CLASSES), skin_bones=bones, skin_weights=skin)
         material = resolve_material(TYPICAL_PRESETS[garment_type][0])
         garments.append(garment_with_material(garment_type, garment_type, mesh, material))
+        report(garment_progress, "garments", 100.0 * done / len(regions))
     seconds["garments"] = time.perf_counter() - started
+    report(progress, "garments", SEPARATION_PROGRESS["garments"])
 
     avatar = replace(body_only, body=inner, garments=sorted(garments, key=lambda garment: garment.layer))
     avatar.validate()
