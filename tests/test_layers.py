@@ -1,7 +1,7 @@
 """The package layers, checked from the source (ast): no import circles, no import from a higher
 layer. Every import counts, also those inside functions.
 
-    cha_core substrate (lowest first): plotting, config -> body -> avatar -> garments -> drive ->
+    cha_core substrate (lowest first): plotting, config, progress -> body -> avatar -> garments -> drive ->
         render -> physics -> metrics -> motion -> data
     cha_core stages: may import the substrate and earlier stages of STAGES, never a later one
     cha_ros: may import cha_core; only its command modules (cli.py, *_cli.py) import cha_bench
@@ -15,8 +15,8 @@ from pathlib import Path
 
 from helpers import REPO
 
-SUBSTRATE = ("plotting", "config", "body", "avatar", "garments", "drive", "render", "physics", "metrics", "motion",
-             "data")
+SUBSTRATE = ("plotting", "config", "progress", "body", "avatar", "garments", "drive", "render", "physics", "metrics",
+             "motion", "data")
 STAGES = ("selection", "hps", "recon", "separation", "recovery", "editing", "effects", "dynamics", "stream")
 ROS_ONLY = ("rclpy", "cha_msgs", "rcl_interfaces", "diagnostic_msgs", "sensor_msgs", "visualization_msgs",
             "std_msgs", "builtin_interfaces", "rosgraph_msgs", "cha_ros", "cha_bench")

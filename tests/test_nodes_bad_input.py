@@ -240,14 +240,21 @@ def test_frame_selector_drops_bad_input_and_publishes_keyframes(rclpy_context):
         probe.close()
 
 
+def selector_under_test(context, **parameters):
+    """(frame_selector with these parameters, a Probe around it, the probe's image and body_params
+    publishers, the keyframe sets it received)."""
+    selector = FrameSelectorNode(context=context, parameter_overrides=[
+        Parameter(name, value=value) for name, value in parameters.items()])
+    probe = Probe(context, selector)
+    images = probe.node.create_publisher(Image, "camera/image_raw", NEWEST_ONLY)
+    params = probe.node.create_publisher(BodyParams, "body_params", NEWEST_ONLY)
+    return selector, probe, images, params, probe.record(KeyframeSet, "keyframes", LATCHED)
+
+
 def test_frame_selector_republishes_on_improvement(rclpy_context):
-    selector = FrameSelectorNode(context=rclpy_context, parameter_overrides=[
-        Parameter("num_keyframes", value=4), Parameter("min_gap_reduction_deg", value=3.0)])
-    probe = Probe(rclpy_context, selector)
+    selector, probe, images, params, keyframes = selector_under_test(rclpy_context, num_keyframes=4,
+                                                                     min_gap_reduction_deg=3.0)
     try:
-        images = probe.node.create_publisher(Image, "camera/image_raw", NEWEST_ONLY)
-        params = probe.node.create_publisher(BodyParams, "body_params", NEWEST_ONLY)
-        keyframes = probe.record(KeyframeSet, "keyframes", LATCHED)
         probe.wait_matched([images, params, selector.publisher], [])
         feed_frames(probe, selector, params, images, [0.0, 85.0, 180.0, -90.0], [0.9] * 4)
         probe.spin_until(lambda: keyframes, "the first keyframe set")
@@ -269,15 +276,11 @@ def test_frame_selector_republishes_on_improvement(rclpy_context):
 def test_frame_selector_publishes_one_set_per_loop_of_the_same_frames_and_rebuilds_when_asked(rclpy_context):
     # Complete at 90° + 20°: the set's 108° gap leaves room for a 15° gain, so the node keeps
     # pairing frames after it (the looped frames are seen, not skipped).
-    selector = FrameSelectorNode(context=rclpy_context, parameter_overrides=[
-        Parameter("num_keyframes", value=4), Parameter("coverage_tolerance_deg", value=20.0)])
-    probe = Probe(rclpy_context, selector)
+    selector, probe, images, params, keyframes = selector_under_test(rclpy_context, num_keyframes=4,
+                                                                     coverage_tolerance_deg=20.0)
     try:
-        images = probe.node.create_publisher(Image, "camera/image_raw", NEWEST_ONLY)
-        params = probe.node.create_publisher(BodyParams, "body_params", NEWEST_ONLY)
         rebuild_topic = probe.node.create_publisher(Empty, "rebuild", NEWEST_ONLY)
         rebuild_service = probe.node.create_client(Trigger, "/frame_selector/rebuild")
-        keyframes = probe.record(KeyframeSet, "keyframes", LATCHED)
         probe.wait_matched([images, params, rebuild_topic, selector.publisher], [])
         probe.spin_until(rebuild_service.service_is_ready, "the rebuild service")
         loop = [0.0, 108.0, 180.0, -90.0]
