@@ -96,7 +96,8 @@ def test_separation_reports_its_progress_after_each_step_and_garment(separated, 
     assert is_monotone_to_100(separation_progress.percents)
     garment_reports = [percent for step, percent in separation_progress if step == "garments"]
     assert len(garment_reports) == len(separated.regions) + 1 == 3
-    assert [percent for _, percent in separation_progress[:4]] == [13.0, 17.0, 21.0, 88.0]
+    # inner_body (21 % to 88 %): after its oriented points, its Poisson surface and its skin weights
+    assert separation_progress.percents[:6] == pytest.approx([13.0, 17.0, 21.0, 33.06, 76.61, 88.0])
     assert garment_reports == pytest.approx([94.0, 100.0, 100.0])
 
 

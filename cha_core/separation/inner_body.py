@@ -18,6 +18,7 @@ import numpy as np
 import pymeshlab
 
 from cha_core.config import setting
+from cha_core.progress import Progress, report
 from cha_core.avatar.model import Avatar, MeshData, check_triangle_mesh
 from cha_core.garments import GarmentBody
 from cha_core.garments.geometry import largest_component, vertex_normals
@@ -67,14 +68,20 @@ def _outward_normals(body: GarmentBody, vertices: np.ndarray, faces: np.ndarray)
     return normals
 
 
+INNER_BODY_PROGRESS = {"points": 18.0, "poisson": 83.0, "skin": 100.0}
+"""Percent of build_inner_body done after each of its steps: on the demo mesh the oriented points
+took 0.6 s, the Poisson surface (one pymeshlab call) 2.2 s and the skin weights 0.5 s."""
+
+
 def build_inner_body(avatar: Avatar, vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray | None = None,
-                     config: InnerBodyConfig = InnerBodyConfig()) -> MeshData:
+                     config: InnerBodyConfig = InnerBodyConfig(), progress: Progress | None = None) -> MeshData:
     """Merge the reconstruction's head with the body model's body.
 
     Args:
         avatar: the body model fitted to the person, canonical pose (avatar.body skinned).
         vertices: (V, 3) reconstructed canonical mesh, same frame; faces: (F, 3).
         labels: (V,) per-vertex classes from the joint classification, or None.
+        progress: cha_core.progress callback, step "inner_body", after each step (INNER_BODY_PROGRESS).
     Returns:
         MeshData: closed triangle mesh (the largest Poisson component), float32 vertices,
         outward normals, skin_bones / skin_weights from the nearest body-model surface point.
@@ -92,6 +99,7 @@ def build_inner_body(avatar: Avatar, vertices: np.ndarray, faces: np.ndarray, la
     body_keep = body.group_weight["head"] <= config.head_weight
     points = np.concatenate([vertices[head], body.vertices[body_keep]])
     normals = np.concatenate([_outward_normals(body, vertices, faces)[head], body.normals[body_keep]])
+    report(progress, "inner_body", INNER_BODY_PROGRESS["points"])
     meshes = pymeshlab.MeshSet()
     meshes.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(points),
                                    v_normals_matrix=np.ascontiguousarray(normals)))
@@ -101,7 +109,9 @@ def build_inner_body(avatar: Avatar, vertices: np.ndarray, faces: np.ndarray, la
     result = meshes.current_mesh()
     merged_vertices, merged_faces = largest_component(result.vertex_matrix().astype(np.float64),
                                                       result.face_matrix().astype(np.int64))
+    report(progress, "inner_body", INNER_BODY_PROGRESS["poisson"])
     bones, weights = transfer_skin_weights(body, merged_vertices, merged_faces, diffusion_iterations=0)
+    report(progress, "inner_body", INNER_BODY_PROGRESS["skin"])
     inner = MeshData(vertices=merged_vertices.astype(np.float32), faces=merged_faces,
                      normals=vertex_normals(merged_vertices, merged_faces).astype(np.float32),
                      skin_bones=bones, skin_weights=weights)

@@ -43,8 +43,9 @@ from cha_core.progress import Progress, report, within
 from cha_core.render import SEMANTIC_CLASSES, Camera, Renderer
 
 SEPARATION_PROGRESS = {"skin": 13.0, "segment": 17.0, "classify": 21.0, "inner_body": 88.0, "garments": 100.0}
-"""Percent done after each step in separate_clothing's progress reports (garments: in equal parts
-per garment): on the demo mesh with five keyframes the steps took 0.74, 0.22, 0.22, 3.7 and 0.67 s."""
+"""Percent done after each step in separate_clothing's progress reports (inner_body: its own steps,
+garments: in equal parts per garment): on the demo mesh with five keyframes the steps took 0.74,
+0.22, 0.22, 3.7 and 0.67 s."""
 
 
 @dataclass
@@ -187,9 +188,9 @@ def separate_clothing(body_avatar: Avatar, vertices: np.ndarray, faces: np.ndarr
     report(progress, "classify", SEPARATION_PROGRESS["classify"])
 
     started = time.perf_counter()
-    inner = build_inner_body(body_only, vertices, faces, labels, config.inner_body)
+    inner = build_inner_body(body_only, vertices, faces, labels, config.inner_body,
+                             within(progress, SEPARATION_PROGRESS["classify"], SEPARATION_PROGRESS["inner_body"]))
     seconds["inner_body"] = time.perf_counter() - started
-    report(progress, "inner_body", SEPARATION_PROGRESS["inner_body"])
 
     started = time.perf_counter()
     body = GarmentBody.from_avatar(body_only)
