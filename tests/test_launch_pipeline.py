@@ -60,8 +60,8 @@ def test_keyframes_and_one_canonical_mesh_around_the_clothed_body(pipeline_run):
     from cha_ros.conversions import mesh_from_msg
 
     _, messages, _ = pipeline_run
-    assert len(messages["/keyframes"][-1].images) == 5
-    # the frame selector's quick improvement of the set is absorbed by the reconstructor's settle_s
+    # one build: pass 2 replays the same frames, and no set covers the yaw 15° better than the first
+    assert len(messages["/keyframes"]) == 1 and len(messages["/keyframes"][0].images) == 5
     assert len(messages["/canonical_mesh"]) == 1
     mesh = mesh_from_msg(messages["/canonical_mesh"][0])
     assert trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).is_watertight and len(mesh.vertices) > 10_000
