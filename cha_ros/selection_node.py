@@ -21,6 +21,7 @@ from collections import OrderedDict
 import numpy as np
 from cha_msgs.msg import BodyParams, KeyframeSet
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Empty
 from std_srvs.srv import Trigger
@@ -83,8 +84,9 @@ class FrameSelectorNode(Node):
         self.sets_published = 0
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(KeyframeSet, "keyframes", LATCHED)
+        # raw: an image is deserialized only while frames are collected (once a set is final, images cost nothing)
         self.create_subscription(Image, "camera/image_raw",
-                                 guarded(self.diagnostics, "image", self.on_image), image_qos)
+                                 guarded(self.diagnostics, "image", self.on_serialized_image), image_qos, raw=True)
         self.create_subscription(CameraInfo, "camera/camera_info",
                                  guarded(self.diagnostics, "camera_info", self.on_camera_info), image_qos)
         self.create_subscription(BodyParams, "body_params",
@@ -116,9 +118,11 @@ class FrameSelectorNode(Node):
         self.camera_infos.put(stamp_to_ns(msg.header.stamp), msg)
         self.latest_camera_info = msg
 
+    def on_serialized_image(self, data: bytes) -> None:
+        if not self.finished:
+            self.on_image(deserialize_message(data, Image))
+
     def on_image(self, msg: Image) -> None:
-        if self.finished:
-            return
         image_to_array(msg)
         stamp_ns = stamp_to_ns(msg.header.stamp)
         params = self.params.take(stamp_ns, self.tolerance_ns)
