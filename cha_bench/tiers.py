@@ -37,13 +37,13 @@ def demo_frames(frames: int):
     return motion[:frames]
 
 
-def run_tier(avatar, motion, tier: str | None, garment_threads: int):
+def run_tier(avatar, motion, tier: str | None, garment_threads: int, batched: bool):
     """(T, V_all, 3) garments in the simulation frame, body (T, N, 3), animate() ms per frame."""
     from cha_core.dynamics.runtime import AnimatorConfig, GarmentAnimator, rotation_to_y_up
     from cha_core.dynamics.tiers import DeadlineConfig
 
     config = AnimatorConfig(solver="skinning") if tier is None else AnimatorConfig(
-        garment_threads=garment_threads, deadline=DeadlineConfig(fixed_tier=tier))
+        garment_threads=garment_threads, batch_garments=batched, deadline=DeadlineConfig(fixed_tier=tier))
     animator = GarmentAnimator(config)
     animator.set_avatar(avatar)
     rotation = rotation_to_y_up(config.up)
@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=120, help="frames of bags/demo's motion (<= 168)")
     parser.add_argument("--garment-threads", type=int, default=AnimatorConfig().garment_threads,
                         help="garments stepped at once (the dynamics node's garment_threads)")
+    parser.add_argument("--batch", action="store_true", help="one network call for both garments (batch_garments)")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench")
     args = parser.parse_args(argv)
     if args.frames <= 2 * WARMUP_FRAMES:
@@ -107,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     motion = demo_frames(args.frames)
     config = AnimatorConfig()
     tiers = list(config.deadline.tier_names) + [None]
-    runs = {tier: run_tier(avatar, motion, tier, args.garment_threads) for tier in tqdm(tiers, desc="tiers")}
+    runs = {tier: run_tier(avatar, motion, tier, args.garment_threads, args.batch) for tier in tqdm(tiers, desc="tiers")}
     reference = runs[tiers[0]][0]
     rows = []
     for tier, fraction in zip(tiers, list(config.deadline.tier_fractions) + [0.0]):
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                      inside, fraction))
     vertices = sum(len(g.mesh.vertices) for g in avatar.garments)
     print(f"\nquality tiers: demo avatar ({vertices} garment vertices), {len(motion)} frames of bags/demo, "
-          f"garment_threads {args.garment_threads}, torch 1 thread ({time.strftime('%Y-%m-%d')}, "
+          f"garment_threads {args.garment_threads}{', batched' if args.batch else ''}, torch 1 thread ({time.strftime('%Y-%m-%d')}, "
           f"{Path('/proc/cpuinfo').read_text().count('processor')} cores)")
     print(format_table([Column("tier", 0, width=12, align="<"), Column("simulated", 8, ".3f", 9),
                         Column("ms mean", 1, ".1f", 8), Column("ms p95", 2, ".1f", 7),

@@ -119,8 +119,10 @@ class AnimatorConfig:
     garment_threads: int = setting(2, "simulated garments the network steps at once, each on its own thread "
                                       "(ClothDynamics.garment_threads; 2 garments on 2 cores: 8k vertices in "
                                       "31 ms instead of 53)")
-    batch_garments: bool = setting(True, "one network call on all simulated garments' graphs side by side (features "
-                                         "and projections still on garment_threads threads): the per-call cost once")
+    batch_garments: bool = setting(False, "one network call on all simulated garments' graphs side by side (features "
+                                          "and projections still on garment_threads threads): the per-call cost "
+                                          "once; with garment_threads 1, 10 % faster at the eighth/quarter tiers, "
+                                          "slower at full (`cha bench tiers --batch`)")
 
     def __post_init__(self) -> None:
         self.validate()
