@@ -20,6 +20,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "real": ("cha_bench.real", "real green-screen video: silhouette/garment IoU of the posed avatar; synthetic shape error"),
     "stream": ("cha_bench.stream", "compact avatar stream: bytes/frame, Mbit/s, garment/body error, encode/decode ms "
                "per coding choice; --hosts: two network namespaces, impaired link"),
+    "viewer": ("cha_bench.viewer", "rerun viewer of a session bag: .rrd and bag MB per minute (raw vs JPEG images), "
+               "headless screenshot"),
 }
 
 

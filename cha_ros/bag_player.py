@@ -1,6 +1,9 @@
 """Node `bag_player`: replays a bag (cha_ros.bag format) at its recorded timing.
 
-Messages are published as the recorded CDR bytes (nothing is deserialized). Topics recorded
+Messages are published as the recorded CDR bytes (nothing is deserialized), except camera images
+the recorder stored only compressed: a sensor_msgs/CompressedImage topic `<topic>/compressed`
+without a raw `<topic>` in the bag is decoded and published as sensor_msgs/Image on `<topic>`, so
+every node replays a compressed bag as it would the raw one. Topics recorded
 as latched are published reliable + transient_local, the others reliable with a queue of 100.
 With publish_clock the bag time goes out on /clock, so nodes with use_sim_time follow the bag.
 
@@ -28,11 +31,14 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import CompressedImage
 from rosgraph_msgs.msg import Clock
 
 from cha_ros.bag import BagReader
 from cha_ros.conversions import get_message, ns_to_stamp
+from cha_ros.image_codec import COMPRESSED_SUFFIX, COMPRESSED_TYPE, RAW_TYPE, decompress_image
 from cha_ros.latency import header_stamp_ns
 from cha_ros.node_tools import LATCHED, RELIABLE_QUEUE, declare
 
@@ -70,6 +76,18 @@ def has_leading_header(type_name: str) -> bool:
     """True if the message type starts with a std_msgs/Header (its stamp can be rewritten in place)."""
     fields = get_message(type_name).get_fields_and_field_types()
     return next(iter(fields.items()), (None, None)) == ("header", "std_msgs/Header")
+
+
+def decoded_image_topics(bag_topics: dict[str, tuple[str, str]]) -> dict[str, str]:
+    """{`<topic>/compressed`: `<topic>`} for the bag's compressed image topics that have no raw twin."""
+    return {topic: topic[:-len(COMPRESSED_SUFFIX)] for topic, (type_name, _) in bag_topics.items()
+            if type_name == COMPRESSED_TYPE and topic.endswith(COMPRESSED_SUFFIX)
+            and topic[:-len(COMPRESSED_SUFFIX)] not in bag_topics}
+
+
+def decode_image_cdr(data: bytes) -> bytes:
+    """CDR of the sensor_msgs/Image that a CDR sensor_msgs/CompressedImage decodes to."""
+    return serialize_message(decompress_image(deserialize_message(bytes(data), CompressedImage)))
 
 
 def restamp_cdr(data: bytes, stamp_ns: int) -> bytes:
@@ -142,15 +160,19 @@ class BagPlayer(Node):
         self.pace_subscription = None
         self.reader = BagReader(self.bag_path)
         bag_topics = self.reader.topics()
-        missing = [topic for topic in selected if topic not in bag_topics]
+        missing = [topic for topic in selected if topic not in bag_topics and
+                   topic + COMPRESSED_SUFFIX not in bag_topics]
         if missing:
             self.get_logger().warning(f"topics not in the bag: {missing}")
-        self.topics = {t: v for t, v in bag_topics.items() if not selected or t in selected}
+        # Decoded compressed images go out under the raw name: the names selected and paced by.
+        self.decoded = decoded_image_topics(bag_topics)
+        self.published_names = {topic: self.decoded.get(topic, topic) for topic in bag_topics}
+        self.topics = {t: v for t, v in bag_topics.items() if not selected or self.published_names[t] in selected}
         if self.publish_clock:
             self.topics.pop("/clock", None)  # the player's own /clock replaces a recorded one
         self.publishers_by_topic = {
-            topic: self.create_publisher(get_message(type_name), topic,
-                                         LATCHED if qos == "latched" else RELIABLE_QUEUE)
+            topic: self.create_publisher(get_message(RAW_TYPE if topic in self.decoded else type_name),
+                                         self.published_names[topic], LATCHED if qos == "latched" else RELIABLE_QUEUE)
             for topic, (type_name, qos) in self.topics.items()}
         self.clock_publisher = self.create_publisher(Clock, "/clock", CLOCK_QOS) if self.publish_clock else None
         self.restamped_topics = {topic for topic, (type_name, _) in self.topics.items()
@@ -264,7 +286,9 @@ class BagPlayer(Node):
                 schedule = PlaybackSchedule(self.rate, log_time_ns, time.monotonic())
                 wall_offset_ns = time.time_ns() - int(schedule.wall_start_s * 1e9)
             self._wait(schedule.due_s(log_time_ns), schedule)
-            if paced and topic == self.pace_after and paced_stamp is not None:
+            if topic in self.decoded:
+                data = decode_image_cdr(data)
+            if paced and self.published_names[topic] == self.pace_after and paced_stamp is not None:
                 schedule.wall_start_s += self.wait_for_paced_output(paced_stamp)
             if self.clock_publisher is not None:
                 self._publish_clock(log_time_ns)
@@ -273,7 +297,7 @@ class BagPlayer(Node):
                 data = restamp_cdr(data, int(due_s * 1e9) + wall_offset_ns)
             self.publishers_by_topic[topic].publish(bytes(data))
             published += 1
-            if paced and topic == self.pace_after:
+            if paced and self.published_names[topic] == self.pace_after:
                 paced_stamp = header_stamp_ns(data)
             if time.monotonic() - last_report >= 2.0:
                 last_report = time.monotonic()

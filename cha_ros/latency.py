@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from cha_ros.bag import BagReader
+from cha_ros.image_codec import COMPRESSED_SUFFIX
 
 CHAIN = ("/camera/image_raw", "/body_params", "/avatar_frame")
 
@@ -77,7 +78,9 @@ def analyse_session(bag: str | Path, live_stamps: bool = False) -> LatencyReport
     processing: dict[str, list[float]] = {}
     reader = BagReader(bag)
     current_pass, last_image_stamp = 0, None
-    for topic, _, log_time_ns, data in reader.messages(list(CHAIN)):
+    compressed_images = CHAIN[0] + COMPRESSED_SUFFIX  # the recorder's default: images as JPEG
+    for topic, _, log_time_ns, data in reader.messages([*CHAIN, compressed_images]):
+        topic = CHAIN[0] if topic == compressed_images else topic
         stamp = header_stamp_ns(data)
         if topic == CHAIN[0]:
             if last_image_stamp is not None and stamp < last_image_stamp:

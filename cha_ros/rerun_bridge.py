@@ -1,67 +1,43 @@
-"""rerun_bridge node: logs the camera, keyframes and posed avatar to Rerun.
+"""rerun_bridge node: shows a session in Rerun (layout and entities: cha_ros.rerun_scene).
 
 Modes (`mode`): 'save' writes an .rrd file (`output`); 'serve' starts a web viewer
 (`rerun --serve-web`, bound to 127.0.0.1 only) and streams to it; 'connect' streams
 to an existing viewer at `url`.
 
-Topics: sub `camera/image_raw` (sensor_msgs/Image, SENSOR_STREAM), `keyframes`
-(cha_msgs/KeyframeSet, LATCHED), `labelled_mesh` (cha_msgs/TriangleMesh with labels, LATCHED),
-`avatar` (cha_msgs/AvatarModel, LATCHED), `avatar_frame` (cha_msgs/AvatarFrame, NEWEST_ONLY).
+Topics: sub `camera/image_raw` (sensor_msgs/Image, SENSOR_STREAM; logged as JPEG at most
+`image_rate_hz`), `camera/camera_info` (sensor_msgs/CameraInfo, NEWEST_ONLY) and `body_params`
+(cha_msgs/BodyParams, NEWEST_ONLY; K of pinhole estimates where no camera_info is published): the
+pinhole that projects the avatar over the image; `keyframes` (cha_msgs/KeyframeSet, LATCHED),
+`labelled_mesh` (cha_msgs/TriangleMesh with labels, LATCHED), `avatar` and `preview_avatar`
+(cha_msgs/AvatarModel, LATCHED; the preview is a body-only avatar shown until the real one
+arrives), `avatar_frame` (cha_msgs/AvatarFrame, NEWEST_ONLY: drawn with the model its
+avatar_id/version names), `/diagnostics` (a text log, and the build progress of statuses with
+`stage` and `progress` values).
 
-Entities: camera/image, keyframes/<i> (+ keyframes/<i>/yaw text), canonical/labelled_mesh (the
-segmented reconstruction in the canonical frame, vertex colours by class), avatar/body,
-avatar/garments/<name> (Mesh3D with vertex normals), timings/<stage> (Scalars, ms).
-Timelines: `frame` (frame_index of the latest avatar frame) and `stamp`
-(capture stamp of the message).
+In 'save' mode the bridge reports the .rrd size per minute of session (from its first data
+message) on /diagnostics (`recording_mb_per_min`) and at shutdown.
 """
 from __future__ import annotations
 
-import math
 import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import rerun as rr
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 
-from cha_core.drive.mesh_ops import VertexNormals
-from cha_ros.conversions import (avatar_frame_vertices, avatar_from_msg, get_message, image_to_array, mesh_from_msg,
-                                 stamp_to_ns)
-from cha_ros.marker import label_colors, mesh_colors
+from cha_ros.conversions import get_message
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY, SENSOR_STREAM, Diagnostics, declare, guarded, run_node
+from cha_ros.rerun_scene import RerunScene, SceneSettings, mb_per_minute
 
 MODES = ("save", "serve", "connect")
 LOCALHOST = "127.0.0.1"
-
-
-def downscale(pixels: np.ndarray, max_side: int) -> np.ndarray:
-    """(H, W, 3) image shrunk (area filter) so that its longer side is at most max_side."""
-    longest = max(pixels.shape[:2])
-    if max_side <= 0 or longest <= max_side:
-        return pixels
-    scale = max_side / longest
-    size = (max(1, round(pixels.shape[1] * scale)), max(1, round(pixels.shape[0] * scale)))
-    return cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
-
-
-class _AvatarTopology:
-    """Faces, colours and normal estimators of one avatar's meshes (body, then garments)."""
-
-    def __init__(self, msg):
-        avatar = avatar_from_msg(msg)
-        self.key = (avatar.avatar_id, avatar.version)
-        meshes = [avatar.body] + [garment.mesh for garment in avatar.garments]
-        self.paths = ["avatar/body"] + [f"avatar/garments/{garment.name}" for garment in avatar.garments]
-        self.faces = [mesh.faces.astype(np.uint32) for mesh in meshes]
-        self.vertex_counts = [len(mesh.vertices) for mesh in meshes]
-        self.normals = [VertexNormals(mesh.faces, len(mesh.vertices)) for mesh in meshes]
-        self.colors = [tuple(int(round(255 * c)) for c in rgba) for rgba in mesh_colors(len(avatar.garments))]
-        self.logged_topology = False
+DIAGNOSTICS_QOS_DEPTH = 20
 
 
 class RerunBridge(Node):
@@ -74,9 +50,19 @@ class RerunBridge(Node):
                            "gRPC url of the viewer in 'connect' mode")
         self.grpc_port = declare(self, "grpc_port", 9876, "gRPC port of the served viewer ('serve' mode)")
         self.web_port = declare(self, "web_port", 9090, "HTTP port of the served web viewer ('serve' mode)")
-        self.log_images = declare(self, "log_images", True, "log camera and keyframe images")
-        self.image_max_side = declare(self, "image_max_side", 640,
-                                      "images are downscaled to this longer side, px (0 = full size)")
+        defaults = SceneSettings()
+        settings = SceneSettings(
+            log_images=declare(self, "log_images", defaults.log_images, "log camera and keyframe images"),
+            image_max_side=declare(self, "image_max_side", defaults.image_max_side,
+                                   "images are downscaled to this longer side, px (0 = full size)"),
+            jpeg_quality=declare(self, "jpeg_quality", defaults.jpeg_quality, "JPEG quality of logged images, 1..100"),
+            image_rate_hz=float(declare(self, "image_rate_hz", defaults.image_rate_hz,
+                                        "camera images logged per second of stamp time, at most (0 = every image)")),
+            mesh_max_vertices=declare(self, "mesh_max_vertices", defaults.mesh_max_vertices,
+                                      "vertex budget of the shown avatar, body + garments (a level of detail; "
+                                      "0 = full meshes)"),
+            mesh_rate_hz=float(declare(self, "mesh_rate_hz", defaults.mesh_rate_hz,
+                                       "avatar meshes logged per second of stamp time, at most (0 = every frame)")))
         self.application_id = declare(self, "application_id", "cha_ros", "Rerun application id")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
@@ -84,20 +70,32 @@ class RerunBridge(Node):
         self.viewer_process: subprocess.Popen | None = None
         self.recording = rr.RecordingStream(self.application_id)
         self._open_sink()
-        self.topology: _AvatarTopology | None = None
-        self.frame_index = 0
-        self.logged_frames = 0
-        if self.log_images:
-            self.create_subscription(Image, "camera/image_raw",
-                                     guarded(self.diagnostics, "image", self.on_image), SENSOR_STREAM)
-        self.create_subscription(get_message("cha_msgs/KeyframeSet"), "keyframes",
-                                 guarded(self.diagnostics, "keyframes", self.on_keyframes), LATCHED)
-        self.create_subscription(get_message("cha_msgs/TriangleMesh"), "labelled_mesh",
-                                 guarded(self.diagnostics, "labelled_mesh", self.on_labelled_mesh), LATCHED)
-        self.create_subscription(get_message("cha_msgs/AvatarModel"), "avatar",
-                                 guarded(self.diagnostics, "avatar", self.on_avatar), LATCHED)
-        self.create_subscription(get_message("cha_msgs/AvatarFrame"), "avatar_frame",
-                                 guarded(self.diagnostics, "avatar_frame", self.on_avatar_frame), NEWEST_ONLY)
+        self.scene = RerunScene(self.recording, settings)
+        self.first_message_s: float | None = None
+        if settings.log_images:
+            self.create_subscription(Image, "camera/image_raw", self._guarded("image", self.scene.image), SENSOR_STREAM)
+        subscriptions = [(CameraInfo, "camera/camera_info", self.scene.camera_info, NEWEST_ONLY),
+                         (get_message("cha_msgs/BodyParams"), "body_params", self.scene.body_params, NEWEST_ONLY),
+                         (get_message("cha_msgs/KeyframeSet"), "keyframes", self.scene.keyframes, LATCHED),
+                         (get_message("cha_msgs/TriangleMesh"), "labelled_mesh", self.scene.labelled_mesh, LATCHED),
+                         (get_message("cha_msgs/AvatarModel"), "avatar", self.on_avatar, LATCHED),
+                         (get_message("cha_msgs/AvatarModel"), "preview_avatar", self.scene.preview_avatar, LATCHED),
+                         (get_message("cha_msgs/AvatarFrame"), "avatar_frame", self.on_avatar_frame, NEWEST_ONLY),
+                         (DiagnosticArray, "/diagnostics", self.scene.diagnostics, DIAGNOSTICS_QOS_DEPTH)]
+        for message_type, topic, callback, qos in subscriptions:
+            self.create_subscription(message_type, topic, self._guarded(topic, callback), qos)
+
+    @property
+    def logged_frames(self) -> int:
+        return self.scene.logged_frames
+
+    def _guarded(self, what: str, callback):
+        """guarded(callback), also noting when the session's first data message arrived."""
+        def started(msg):
+            if self.first_message_s is None and what != "/diagnostics":
+                self.first_message_s = time.monotonic()
+            callback(msg)
+        return guarded(self.diagnostics, what, started)
 
     def _open_sink(self) -> None:
         if self.mode == "save":
@@ -118,79 +116,38 @@ class RerunBridge(Node):
             self.recording.connect_grpc(url)
             self.get_logger().info(f"web viewer at http://{LOCALHOST}:{self.web_port}/?url={url}")
 
-    def _set_time(self, stamp) -> None:
-        self.recording.set_time("frame", sequence=self.frame_index)
-        self.recording.set_time("stamp", timestamp=np.datetime64(stamp_to_ns(stamp), "ns"))
-
-    def on_image(self, msg) -> None:
-        pixels = downscale(image_to_array(msg), self.image_max_side)
-        self._set_time(msg.header.stamp)
-        self.recording.log("camera/image", rr.Image(pixels))
-
-    def on_keyframes(self, msg) -> None:
-        count = len(msg.yaw)
-        if len(msg.images) != count or len(msg.reasons) != count:
-            raise ValueError(f"KeyframeSet has {len(msg.images)} images, {count} yaws and "
-                             f"{len(msg.reasons)} reasons; they must match")
-        images = [downscale(image_to_array(image), self.image_max_side) for image in msg.images] \
-            if self.log_images else []
-        self._set_time(msg.header.stamp)
-        self.recording.log("keyframes", rr.Clear(recursive=True))
-        for index in range(count):
-            if images:
-                self.recording.log(f"keyframes/{index}", rr.Image(images[index]))
-            self.recording.log(f"keyframes/{index}/yaw", rr.TextDocument(
-                f"yaw {math.degrees(msg.yaw[index]):.1f} deg: {msg.reasons[index]}"))
-        self.get_logger().info(f"logged {count} keyframes")
-
-    def on_labelled_mesh(self, msg) -> None:
-        mesh = mesh_from_msg(msg)
-        if mesh.labels is None:
-            raise ValueError("labelled_mesh carries no labels")
-        colors = label_colors(mesh.labels, mesh.class_names)
-        self._set_time(msg.header.stamp)
-        self.recording.log("canonical/labelled_mesh", rr.Mesh3D(
-            vertex_positions=mesh.vertices, triangle_indices=mesh.faces.astype(np.uint32), vertex_colors=colors))
-        self.get_logger().info(f"logged the labelled canonical mesh ({len(mesh.vertices)} vertices)")
+    def recording_rate(self) -> tuple[int, float, float] | None:
+        """(bytes written, session seconds, MB per minute) of the .rrd file ('save' mode, after the
+        first message); None otherwise."""
+        if self.mode != "save" or self.first_message_s is None or not os.path.exists(self.output):
+            return None
+        size = os.path.getsize(self.output)
+        seconds = time.monotonic() - self.first_message_s
+        return size, seconds, mb_per_minute(size, seconds)
 
     def on_avatar(self, msg) -> None:
-        if self.topology is not None and self.topology.key == (msg.avatar_id, int(msg.version)):
-            return
-        self.topology = _AvatarTopology(msg)
-        self.get_logger().info(f"avatar {msg.avatar_id!r} v{msg.version}: {len(self.topology.paths)} meshes")
+        self.scene.avatar(msg)
+        self.get_logger().info(f"avatar {msg.avatar_id!r} v{msg.version}")
 
     def on_avatar_frame(self, msg) -> None:
-        topology = self.topology
-        if topology is None or topology.key != (msg.avatar_id, int(msg.avatar_version)):
-            raise ValueError(f"frame of avatar {msg.avatar_id!r} v{msg.avatar_version} but the current "
-                             f"avatar is {None if topology is None else topology.key}")
-        body, garments = avatar_frame_vertices(msg)
-        vertices = [body, *garments]
-        if [len(v) for v in vertices] != topology.vertex_counts:
-            raise ValueError(f"frame vertex counts {[len(v) for v in vertices]} differ from the avatar's "
-                             f"{topology.vertex_counts}")
-        if len(msg.stage_names) != len(msg.stage_ms):
-            raise ValueError(f"{len(msg.stage_names)} stage names but {len(msg.stage_ms)} timings")
-        self.frame_index = int(msg.frame_index)
-        self._set_time(msg.header.stamp)
-        for path, positions, normals, faces, color in zip(topology.paths, vertices, topology.normals,
-                                                          topology.faces, topology.colors):
-            if topology.logged_topology:
-                # Same topology as the last logged frame: send only what moves.
-                self.recording.log(path, rr.Mesh3D.from_fields(vertex_positions=positions,
-                                                               vertex_normals=normals(positions)))
-            else:
-                self.recording.log(path, rr.Mesh3D(vertex_positions=positions, triangle_indices=faces,
-                                                   vertex_normals=normals(positions), albedo_factor=color))
-        topology.logged_topology = True
-        for stage, ms in zip(msg.stage_names, msg.stage_ms):
-            self.recording.log(f"timings/{stage}", rr.Scalars(float(ms)))
-        self.logged_frames += 1
-        self.diagnostics.ok("logging", frames=self.logged_frames)
+        self.scene.avatar_frame(msg)
+        rate = self.recording_rate()
+        self.diagnostics.ok("logging", frames=self.scene.logged_frames, meshes=self.scene.logged_meshes,
+                            images=self.scene.logged_images,
+                            **({} if rate is None else {"recording_mb": f"{rate[0] / 1e6:.1f}",
+                                                        "recording_mb_per_min": f"{rate[2]:.1f}"}))
 
     def destroy_node(self) -> None:
         self.recording.flush()
         self.recording.disconnect()
+        rate = self.recording_rate()
+        if rate is not None:
+            summary = (f"{self.output}: {rate[0] / 1e6:.1f} MB in {rate[1] / 60:.2f} min = {rate[2]:.1f} MB/min, "
+                       f"{self.scene.logged_frames} avatar frames, {self.scene.logged_images} images")
+            if self.context.ok():
+                self.get_logger().info(summary)
+            else:  # after Ctrl-C the context is gone and rosout with it
+                print(f"[rerun_bridge] {summary}", file=sys.stderr)
         if self.viewer_process is not None and self.viewer_process.poll() is None:
             os.killpg(self.viewer_process.pid, signal.SIGTERM)
             try:
