@@ -52,8 +52,8 @@ def recording_qos(offered: list[QoSProfile]) -> tuple[QoSProfile, str]:
 
 
 class Recorder(Node):
-    def __init__(self):
-        super().__init__("recorder")
+    def __init__(self, **node_options):
+        super().__init__("recorder", **node_options)
         output = declare(self, "output", "", "bag directory to create")
         self.wanted = declare_string_list(self, "topics", "topics to record (empty = all discovered)")
         self.exclude = set(declare_string_list(self, "exclude", "topics never recorded")) | set(DEFAULT_EXCLUDE)

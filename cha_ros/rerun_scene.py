@@ -51,6 +51,7 @@ CANONICAL = "canonical"
 PREVIEW_PREFIX = "preview"
 PREVIEW_RGBA = (0.62, 0.66, 0.72, 1.0)
 KNOWN_MODELS = 4
+RATE_TOLERANCE = 0.9
 KEYFRAME_THUMB_SIDE = 160
 DIAGNOSTIC_LEVELS = {0: "INFO", 1: "WARN", 2: "ERROR", 3: "DEBUG"}  # OK, WARN, ERROR, STALE
 
@@ -118,9 +119,10 @@ def build_progress(values: dict[str, str]) -> str | None:
 
 
 def due(stamp_ns: int, last_ns: int | None, rate_hz: float) -> bool:
-    """Whether a message stamped stamp_ns is logged at rate_hz (0: always) after one at last_ns
-    (a stamp going back, e.g. a replayed bag's next pass, starts over)."""
-    return rate_hz <= 0 or last_ns is None or not 0 <= stamp_ns - last_ns < 1e9 / rate_hz
+    """Whether a message stamped stamp_ns is logged at rate_hz (0: always) after one at last_ns.
+    10 % of the period is stamp jitter (30 Hz stamps at 10 Hz: every third); a stamp going back
+    (a replayed bag's next pass) starts over."""
+    return rate_hz <= 0 or last_ns is None or not 0 <= stamp_ns - last_ns < RATE_TOLERANCE * 1e9 / rate_hz
 
 
 class ModelTopology:
