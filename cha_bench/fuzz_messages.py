@@ -298,6 +298,7 @@ TOPIC_TYPES = {
     "labelled_mesh": "cha_msgs/TriangleMesh",
     "segmented_avatar": "cha_msgs/AvatarModel",
     "avatar": "cha_msgs/AvatarModel",
+    "preview_avatar": "cha_msgs/AvatarModel",
     "avatar_frame": "cha_msgs/AvatarFrame",
     "avatar_edit": "std_msgs/String",
 }
@@ -311,7 +312,8 @@ NODE_TOPICS = {
     "recovery": ["segmented_avatar"],
     "avatar_store": ["avatar", "avatar_edit"],
     "dynamics": ["avatar", "body_params"],
-    "rerun_bridge": ["camera/image_raw", "keyframes", "labelled_mesh", "avatar", "avatar_frame"],
+    "rerun_bridge": ["camera/image_raw", "camera/camera_info", "body_params", "keyframes", "labelled_mesh", "avatar",
+                     "preview_avatar", "avatar_frame"],
 }
 """The topics each node of config/graph_demo.yaml and graph_saved_avatar.yaml deserializes
 (hps once per backend)."""

@@ -34,6 +34,9 @@ from cha_ros.node_tools import declare, run_node
 
 DEFAULT_EXCLUDE = ("/rosout", "/parameter_events")
 IMAGE_MODES = ("raw", "compressed", "both")
+JPEG_QUALITY = 90
+"""Default quality of recorded images (high: replayed bags feed the pipeline again); a 512x512 frame of
+the real test video takes ~17 kB, raw 786 kB (`cha bench viewer`)."""
 
 
 def recording_qos(offered: list[QoSProfile]) -> tuple[QoSProfile, str]:
@@ -65,7 +68,7 @@ class Recorder(Node):
         self.images = declare(self, "images", "compressed",
                               "camera images (sensor_msgs/Image topics): 'compressed' (JPEG on <topic>/compressed), "
                               "'raw' or 'both'")
-        self.jpeg_quality = declare(self, "jpeg_quality", 90, "JPEG quality of compressed images, 1..100")
+        self.jpeg_quality = declare(self, "jpeg_quality", JPEG_QUALITY, "JPEG quality of compressed images, 1..100")
         if self.images not in IMAGE_MODES or not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"images must be one of {IMAGE_MODES} and jpeg_quality in 1..100, got "
                              f"{self.images!r}, {self.jpeg_quality}")

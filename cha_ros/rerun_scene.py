@@ -67,7 +67,7 @@ class SceneSettings:
     """JPEG quality of logged images, 1..100"""
     image_rate_hz: float = 10.0
     """at most this many camera images per second of stamp time (0 = every image)"""
-    mesh_max_vertices: int = 3000
+    mesh_max_vertices: int = 2500
     """vertex budget of the shown avatar (body + garments, a vertex-clustering level of detail; 0 = full meshes)"""
     mesh_rate_hz: float = 10.0
     """at most this many avatar meshes per second of stamp time (0 = every frame; timings go every frame)"""
@@ -168,6 +168,9 @@ def blueprint(keyframes: bool, canonical: bool) -> rrb.Blueprint:
                 rrb.Tabs(rrb.TextLogView(origin=DIAGNOSTICS, name="diagnostics"), *extra_tabs),
                 row_shares=[6, 1, 3]),
             column_shares=[1, 1]),
+        # Capture stamps line the image up with the avatar frame of the same image (`frame` counts
+        # avatar frames only: images between two frames share the earlier one's number).
+        rrb.TimePanel(timeline="stamp", state="collapsed", play_state="following"),
         collapse_panels=True)
 
 
@@ -202,29 +205,41 @@ class RerunScene:
         self.has_canonical = False
         recording.log(WORLD, rr.ViewCoordinates.RDF, static=True)
         recording.log(CANONICAL, rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
+        self.waiting_text: list[tuple[str, rr.TextDocument | rr.TextLog]] = []
         self._send_blueprint()
+        self._status("waiting for the avatar")
 
     def _send_blueprint(self) -> None:
         self.recording.send_blueprint(blueprint(self.has_keyframes, self.has_canonical))
 
     def _set_time(self, stamp=None) -> None:
         """Time of what is logged next: the latest frame index, and stamp (a zero or missing stamp,
-        e.g. of a model, keeps the session's latest stamp). The first call shows the initial status."""
+        e.g. of a model, keeps the session's latest stamp). Text logged before the session's first
+        stamp waits for it (it would be missing from the `stamp` timeline)."""
         stamp_ns = 0 if stamp is None else stamp_to_ns(stamp)
+        first = stamp_ns and self.stamp_ns is None
         if stamp_ns:
             self.stamp_ns = stamp_ns
         self.recording.set_time("frame", sequence=self.frame_index)
         if self.stamp_ns is not None:
             self.recording.set_time("stamp", timestamp=np.datetime64(self.stamp_ns, "ns"))
-        if self.status_text is None:
-            self._status("waiting for the avatar")
+        if first:
+            for path, text in self.waiting_text:
+                self.recording.log(path, text)
+            self.waiting_text.clear()
+
+    def _log_text(self, path: str, text: rr.TextDocument | rr.TextLog) -> None:
+        if self.stamp_ns is None:
+            self.waiting_text.append((path, text))
+        else:
+            self.recording.log(path, text)
 
     def _status(self, text: str, event: bool = False) -> None:
         """The status panel's text; event: also a line in the diagnostics log."""
         self.status_text = text
-        self.recording.log(STATUS, rr.TextDocument(text))
+        self._log_text(STATUS, rr.TextDocument(text))
         if event:
-            self.recording.log(DIAGNOSTICS, rr.TextLog(f"viewer: {text}", level="INFO"))
+            self._log_text(DIAGNOSTICS, rr.TextLog(f"viewer: {text}", level="INFO"))
 
     # --- camera ---------------------------------------------------------------------
 
@@ -377,7 +392,7 @@ class RerunScene:
             if not self.has_keyframes:
                 self.has_keyframes = True
                 self._send_blueprint()
-        self.recording.log(DIAGNOSTICS, rr.TextLog(f"viewer: {count} keyframes, left to right: " + "; ".join(
+        self._log_text(DIAGNOSTICS, rr.TextLog(f"viewer: {count} keyframes, left to right: " + "; ".join(
             f"yaw {math.degrees(yaw):.0f} deg ({reason})" for yaw, reason in zip(msg.yaw, msg.reasons)), level="INFO"))
 
     def labelled_mesh(self, msg) -> None:
@@ -406,7 +421,7 @@ class RerunScene:
             if self.diagnostic_states.get(status.name) == (level, status.message):
                 continue
             self.diagnostic_states[status.name] = (level, status.message)
-            self.recording.log(DIAGNOSTICS, rr.TextLog(f"{status.name}: {status.message}",
+            self._log_text(DIAGNOSTICS, rr.TextLog(f"{status.name}: {status.message}",
                                                        level=DIAGNOSTIC_LEVELS.get(level, "INFO")))
 
 
