@@ -38,6 +38,8 @@ from cha_ros.rerun_scene import RerunScene, SceneSettings, mb_per_minute
 MODES = ("save", "serve", "connect")
 LOCALHOST = "127.0.0.1"
 DIAGNOSTICS_QOS_DEPTH = 20
+"""/diagnostics as its publishers offer it (reliable, volatile); every node reports at 1 Hz and at
+once on a drop, so a queue of 20 holds a burst from the whole graph."""
 
 
 class RerunBridge(Node):
