@@ -74,6 +74,39 @@ def make_arm_avatar() -> Avatar:
                   garments=[sleeve])
 
 
+ARM_FRAME_BASE_NS = 1_700_000_000_000_000_000
+
+
+def arm_frame(avatar: Avatar, index: int):
+    """cha_msgs/AvatarFrame `index` of make_arm_avatar's avatar (or a body-only copy): the forearm bent
+    0.1 rad per frame, stamped at 30 Hz from ARM_FRAME_BASE_NS, stages hps and body_driver."""
+    from cha_core.drive.poser import AvatarSkinner
+    from cha_ros.conversions import avatar_frame_to_msg, ns_to_stamp
+
+    rotations = np.tile(np.eye(3), (3, 1, 1))
+    angle = 0.1 * index
+    rotations[1] = [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]]
+    body, garments = AvatarSkinner(avatar).skin(rotations, np.array([0.0, 0.0, 0.01 * index]))
+    return avatar_frame_to_msg(avatar, index, body, garments, ["hps", "body_driver"], [20.0 + index, 1.5],
+                               ns_to_stamp(ARM_FRAME_BASE_NS + index * 33_333_333))
+
+
+def rrd_rows(path, entity: str, column: str) -> list:
+    """Non-null rows of one component column of an entity in an .rrd, in log order (static first);
+    a row of one instance as that instance."""
+    import rerun as rr
+
+    rows = []
+    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path != entity or column not in batch.schema.names:
+            continue
+        times = batch.column("log_time").cast("int64").to_pylist() if "log_time" in batch.schema.names \
+            else [-1] * batch.num_rows
+        rows += [(time, value) for time, value in zip(times, batch.column(column).to_pylist()) if value is not None]
+    return [value[0] if len(value) == 1 else value for _, value in sorted(rows, key=lambda row: row[0])]
+
+
 def tight_top(avatar: Avatar) -> GarmentData:
     """A garment made of the body's torso faces pushed 1 cm out along the normals, same skin weights."""
     body = avatar.body

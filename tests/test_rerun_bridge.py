@@ -10,13 +10,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from helpers import make_arm_avatar, spin_until
+from helpers import ARM_FRAME_BASE_NS as BASE_NS, arm_frame, make_arm_avatar, rrd_rows, spin_until
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
 from cha_core.body.smplx_layout import SmplxParams
-from cha_ros.conversions import array_to_image, avatar_frame_to_msg, avatar_to_msg, body_params_to_msg, get_message, \
+from cha_ros.conversions import array_to_image, avatar_to_msg, body_params_to_msg, get_message, \
     mesh_to_msg, ns_to_stamp
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY
 from cha_ros.rerun_bridge import RerunBridge
@@ -27,20 +27,8 @@ AvatarFrame = get_message("cha_msgs/AvatarFrame")
 KeyframeSet = get_message("cha_msgs/KeyframeSet")
 FRAMES = 8
 PREVIEW_FRAMES = 3
-BASE_NS = 1_700_000_000_000_000_000
 
 
-
-
-def _arm_frame(avatar, index: int):
-    from cha_core.drive.poser import AvatarSkinner
-
-    rotations = np.tile(np.eye(3), (3, 1, 1))
-    angle = 0.1 * index
-    rotations[1] = [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]]
-    body, garments = AvatarSkinner(avatar).skin(rotations, np.array([0.0, 0.0, 0.01 * index]))
-    return avatar_frame_to_msg(avatar, index, body, garments, ["hps", "body_driver"], [20.0 + index, 1.5],
-                               ns_to_stamp(BASE_NS + index * 33_333_333))
 
 
 def _keyframes(count: int = 3):
@@ -66,22 +54,6 @@ def _read_rrd(path):
         timelines.setdefault(chunk.entity_path, set()).update(chunk.timeline_names)
         columns.setdefault(chunk.entity_path, set()).update(chunk.to_record_batch().schema.names)
     return rows, timelines, columns
-
-
-def _entity_values(path, entity: str, column: str) -> list:
-    """Non-null rows of one component column of an entity in an .rrd, in log order (static first);
-    a row of one instance as that instance."""
-    import rerun as rr
-
-    rows = []
-    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
-        batch = chunk.to_record_batch()
-        if chunk.entity_path != entity or column not in batch.schema.names:
-            continue
-        times = batch.column("log_time").cast("int64").to_pylist() if "log_time" in batch.schema.names \
-            else [-1] * batch.num_rows
-        rows += [(time, value) for time, value in zip(times, batch.column(column).to_pylist()) if value is not None]
-    return [value[0] if len(value) == 1 else value for _, value in sorted(rows, key=lambda row: row[0])]
 
 
 def _view_names(path) -> list[str]:
@@ -147,7 +119,7 @@ def test_session_is_saved_with_layout_compressed_images_and_topology_once(rclpy_
     frame_index = 0
     for _ in range(PREVIEW_FRAMES):
         image_pub.publish(array_to_image(np.full((480, 640, 3), 100, np.uint8), ns_to_stamp(BASE_NS + frame_index)))
-        frame_pub.publish(_arm_frame(preview, frame_index))
+        frame_pub.publish(arm_frame(preview, frame_index))
         frame_index += 1
         assert spin_until(executor, lambda: bridge.logged_frames == frame_index), f"preview frame {frame_index}"
     avatar_pub.publish(avatar_to_msg(avatar))
@@ -159,10 +131,10 @@ def test_session_is_saved_with_layout_compressed_images_and_topology_once(rclpy_
     assert spin_until(executor, lambda: bridge.scene.has_keyframes and bridge.scene.has_canonical)
     for _ in range(FRAMES):
         image_pub.publish(array_to_image(np.full((480, 640, 3), 100, np.uint8), ns_to_stamp(BASE_NS + frame_index)))
-        frame_pub.publish(_arm_frame(avatar, frame_index))
+        frame_pub.publish(arm_frame(avatar, frame_index))
         frame_index += 1
         assert spin_until(executor, lambda: bridge.logged_frames == frame_index), f"frame {frame_index} not logged"
-    frame_pub.publish(_arm_frame(preview, frame_index))  # the preview is gone once the avatar is there
+    frame_pub.publish(arm_frame(preview, frame_index))  # the preview is gone once the avatar is there
     assert spin_until(executor, lambda: bridge.diagnostics.dropped == 1)
     rate = bridge.recording_rate()
     assert rate is not None and rate[0] > 0 and rate[2] == pytest.approx(60.0 * rate[0] / 1e6 / rate[1])
@@ -172,32 +144,32 @@ def test_session_is_saved_with_layout_compressed_images_and_topology_once(rclpy_
     rows, _, columns = _read_rrd(output)
     total = PREVIEW_FRAMES + FRAMES
     # Topology once per avatar (the preview's, then the avatar's), positions and normals every frame.
-    assert len(_entity_values(output, "/world/avatar/body", "Mesh3D:triangle_indices")) == 2
-    assert len(_entity_values(output, "/world/avatar/body", "Mesh3D:vertex_positions")) == total
-    assert len(_entity_values(output, "/world/avatar/body", "Mesh3D:vertex_normals")) == total
-    assert len(_entity_values(output, "/world/avatar/garments/sleeve", "Mesh3D:triangle_indices")) == 1
-    assert len(_entity_values(output, "/world/avatar/garments/sleeve", "Mesh3D:vertex_positions")) == FRAMES
+    assert len(rrd_rows(output, "/world/avatar/body", "Mesh3D:triangle_indices")) == 2
+    assert len(rrd_rows(output, "/world/avatar/body", "Mesh3D:vertex_positions")) == total
+    assert len(rrd_rows(output, "/world/avatar/body", "Mesh3D:vertex_normals")) == total
+    assert len(rrd_rows(output, "/world/avatar/garments/sleeve", "Mesh3D:triangle_indices")) == 1
+    assert len(rrd_rows(output, "/world/avatar/garments/sleeve", "Mesh3D:vertex_positions")) == FRAMES
     assert "Clear:is_recursive" in columns["/world/avatar"]  # the preview is cleared for the avatar
     # JPEG images at the downscaled size; the pinhole's K scaled to it.
-    blobs = _entity_values(output, "/world/camera/image", "EncodedImage:blob")
+    blobs = rrd_rows(output, "/world/camera/image", "EncodedImage:blob")
     assert len(blobs) >= total - 2  # newest-only: an image may replace the one before
-    assert _entity_values(output, "/world/camera/image", "EncodedImage:media_type")[0] == "image/jpeg"
+    assert rrd_rows(output, "/world/camera/image", "EncodedImage:media_type")[0] == "image/jpeg"
     decoded = decode_jpeg(bytes(np.asarray(blobs[0], np.uint8)))
     assert decoded.shape == (240, 320, 3) and np.abs(decoded.astype(int) - 100).max() <= 2
-    image_from_camera = np.asarray(_entity_values(output, "/world/camera", "Pinhole:image_from_camera")[-1])
+    image_from_camera = np.asarray(rrd_rows(output, "/world/camera", "Pinhole:image_from_camera")[-1])
     np.testing.assert_allclose(image_from_camera.reshape(3, 3).T,  # column-major
                                [[250, 0, 160], [0, 250, 120], [0, 0, 1]])
     # One timing plot: a named series per stage, a value per frame.
-    assert _entity_values(output, "/timings/hps", "SeriesLines:names") == ["hps"]
+    assert rrd_rows(output, "/timings/hps", "SeriesLines:names") == ["hps"]
     assert rows["/timings/hps"] == total + 1 and rows["/timings/body_driver"] == total + 1
-    statuses = [text for text in _entity_values(output, "/status", "TextDocument:text")]
+    statuses = [text for text in rrd_rows(output, "/status", "TextDocument:text")]
     assert statuses[0] == "waiting for the avatar" and "building avatar: recon 40 %" in statuses
     assert statuses[-1].startswith("avatar arm v1: body and 1 garments (sleeve)")
-    log = _entity_values(output, "/diagnostics", "TextLog:text")
+    log = rrd_rows(output, "/diagnostics", "TextLog:text")
     assert any(line.startswith("viewer: preview body preview-arm") for line in log)
     assert any(line.startswith("viewer: 3 keyframes") for line in log)
     assert "/recon: working" in log
-    assert len(_entity_values(output, "/keyframes/images", "EncodedImage:blob")) == 1
+    assert len(rrd_rows(output, "/keyframes/images", "EncodedImage:blob")) == 1
     assert rows["/canonical/labelled_mesh"] == 1 and "Mesh3D:vertex_colors" in columns["/canonical/labelled_mesh"]
     # The layout: no keyframe or canonical panels until they exist, then one of each (a send each).
     views = _view_names(output)
@@ -223,7 +195,7 @@ def test_frame_numbers_and_stamps_are_the_time_axes(rclpy_context, executor, tmp
     avatar_pub.publish(avatar_to_msg(avatar))
     assert spin_until(executor, lambda: bridge.scene.real_avatar is not None)
     for index in (0, 1, 2, 5):
-        frame_pub.publish(_arm_frame(avatar, index))
+        frame_pub.publish(arm_frame(avatar, index))
         assert spin_until(executor, lambda: bridge.scene.frame_index == index and bridge.logged_frames > 0)
     executor.remove_node(bridge)
     bridge.destroy_node()

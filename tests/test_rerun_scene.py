@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helpers import make_arm_avatar
+from helpers import arm_frame, make_arm_avatar, rrd_rows
 
 from cha_core.drive.mesh_lod import cluster_lod
 from cha_ros.rerun_scene import SceneSettings, build_progress, due, mb_per_minute, scaled_intrinsics
@@ -66,8 +66,6 @@ def test_cluster_lod_keeps_a_vertex_subset_within_the_budget():
 def test_scene_logs_the_level_of_detail_at_the_mesh_rate(tmp_path):
     import rerun as rr
 
-    from test_rerun_bridge import _arm_frame, _entity_values
-
     from cha_ros.conversions import avatar_to_msg
     from cha_ros.rerun_scene import RerunScene
 
@@ -77,7 +75,7 @@ def test_scene_logs_the_level_of_detail_at_the_mesh_rate(tmp_path):
     recording.save(str(output))
     scene = RerunScene(recording, SceneSettings(mesh_max_vertices=100, mesh_rate_hz=10.0, log_images=False))
     scene.avatar(avatar_to_msg(avatar))
-    frames = [_arm_frame(avatar, index) for index in range(10)]  # 30 Hz stamps
+    frames = [arm_frame(avatar, index) for index in range(10)]  # 30 Hz stamps
     for msg in frames:
         scene.avatar_frame(msg)
     recording.flush()
@@ -85,8 +83,8 @@ def test_scene_logs_the_level_of_detail_at_the_mesh_rate(tmp_path):
     assert scene.logged_frames == 10 and scene.logged_meshes == 4  # frames 0, 3, 6, 9
     lod = scene.models[("arm", 1)].lods[0]
     assert len(lod.vertex_indices) < len(avatar.body.vertices)
-    positions = _entity_values(output, "/world/avatar/body", "Mesh3D:vertex_positions")
+    positions = rrd_rows(output, "/world/avatar/body", "Mesh3D:vertex_positions")
     assert len(positions) == 4
     np.testing.assert_allclose(np.array(positions[1]), np.array(frames[3].body_vertices).reshape(-1, 3)[
         lod.vertex_indices], atol=1e-6)
-    assert len(_entity_values(output, "/timings/hps", "Scalars:scalars")) == 10
+    assert len(rrd_rows(output, "/timings/hps", "Scalars:scalars")) == 10
