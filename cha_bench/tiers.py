@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=120, help="frames of bags/demo's motion (<= 168)")
     parser.add_argument("--garment-threads", type=int, default=AnimatorConfig().garment_threads,
                         help="garments stepped at once (the dynamics node's garment_threads)")
-    parser.add_argument("--batch", action="store_true", help="one network call for both garments (batch_garments)")
+    parser.add_argument("--batch", action=argparse.BooleanOptionalAction, default=AnimatorConfig().batch_garments,
+                        help="one network call for both garments (the dynamics node's batch_garments)")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "out/bench")
     args = parser.parse_args(argv)
     if args.frames <= 2 * WARMUP_FRAMES:
@@ -108,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     motion = demo_frames(args.frames)
     config = AnimatorConfig()
     tiers = list(config.deadline.tier_names) + [None]
-    runs = {tier: run_tier(avatar, motion, tier, args.garment_threads, args.batch) for tier in tqdm(tiers, desc="tiers")}
+    runs = {tier: run_tier(avatar, motion, tier, args.garment_threads, args.batch)
+            for tier in tqdm(tiers, desc="tiers")}
     reference = runs[tiers[0]][0]
     rows = []
     for tier, fraction in zip(tiers, list(config.deadline.tier_fractions) + [0.0]):
@@ -118,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                      inside, fraction))
     vertices = sum(len(g.mesh.vertices) for g in avatar.garments)
     print(f"\nquality tiers: demo avatar ({vertices} garment vertices), {len(motion)} frames of bags/demo, "
-          f"garment_threads {args.garment_threads}{', batched' if args.batch else ''}, torch 1 thread ({time.strftime('%Y-%m-%d')}, "
+          f"garment_threads {args.garment_threads}{', batched' if args.batch else ''}, torch 1 thread "
+          f"({time.strftime('%Y-%m-%d')}, "
           f"{Path('/proc/cpuinfo').read_text().count('processor')} cores)")
     print(format_table([Column("tier", 0, width=12, align="<"), Column("simulated", 8, ".3f", 9),
                         Column("ms mean", 1, ".1f", 8), Column("ms p95", 2, ".1f", 7),

@@ -37,9 +37,8 @@ from sensor_msgs.msg import CompressedImage
 from rosgraph_msgs.msg import Clock
 
 from cha_ros.bag import BagReader
-from cha_ros.conversions import get_message, ns_to_stamp
+from cha_ros.conversions import get_message, header_stamp_ns, ns_to_stamp
 from cha_ros.image_codec import COMPRESSED_SUFFIX, COMPRESSED_TYPE, RAW_TYPE, decompress_image
-from cha_ros.latency import header_stamp_ns
 from cha_ros.node_tools import LATCHED, RELIABLE_QUEUE, declare
 
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import array
 import importlib
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,13 @@ def _array(field, dtype) -> np.ndarray:
 
 def stamp_to_ns(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def header_stamp_ns(data: bytes) -> int:
+    """header.stamp (ns) of a serialized (CDR) message whose first field is a std_msgs/Header, read
+    without deserializing it."""
+    seconds, nanoseconds = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+    return seconds * 1_000_000_000 + nanoseconds
 
 
 def ns_to_stamp(ns: int) -> Time:

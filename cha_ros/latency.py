@@ -23,25 +23,19 @@ with a std_msgs/Header).
 from __future__ import annotations
 
 import re
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from cha_ros.bag import BagReader
+from cha_ros.conversions import header_stamp_ns
 from cha_ros.image_codec import COMPRESSED_SUFFIX
 
 CHAIN = ("/camera/image_raw", "/body_params", "/avatar_frame")
 AVATAR_TOPIC = "/avatar"
 NETWORK_STAGE = "network"
 TIER_EFFECT = re.compile(r"^tier:\s*(\S+)")
-
-
-def header_stamp_ns(data: bytes) -> int:
-    """header.stamp of a CDR message whose first field is a std_msgs/Header."""
-    seconds, nanoseconds = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
-    return seconds * 1_000_000_000 + nanoseconds
 
 
 def frame_tier(effects) -> str | None:

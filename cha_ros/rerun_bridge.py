@@ -29,9 +29,10 @@ from pathlib import Path
 import rerun as rr
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
-from cha_ros.conversions import get_message
+from cha_ros.conversions import get_message, header_stamp_ns
 from cha_ros.node_tools import LATCHED, NEWEST_ONLY, SENSOR_STREAM, Diagnostics, declare, guarded, run_node
 from cha_ros.rerun_scene import RerunScene, SceneSettings, mb_per_minute
 
@@ -75,7 +76,9 @@ class RerunBridge(Node):
         self.scene = RerunScene(self.recording, settings)
         self.first_message_s: float | None = None
         if settings.log_images:
-            self.create_subscription(Image, "camera/image_raw", self._guarded("image", self.scene.image), SENSOR_STREAM)
+            # serialized: the stamp decides first, and only the images the image rate logs are deserialized
+            self.create_subscription(Image, "camera/image_raw", self._guarded("image", self.on_serialized_image),
+                                     SENSOR_STREAM, raw=True)
         subscriptions = [(CameraInfo, "camera/camera_info", self.scene.camera_info, NEWEST_ONLY),
                          (get_message("cha_msgs/BodyParams"), "body_params", self.scene.body_params, NEWEST_ONLY),
                          (get_message("cha_msgs/KeyframeSet"), "keyframes", self.scene.keyframes, LATCHED),
@@ -126,6 +129,10 @@ class RerunBridge(Node):
         size = os.path.getsize(self.output)
         seconds = time.monotonic() - self.first_message_s
         return size, seconds, mb_per_minute(size, seconds)
+
+    def on_serialized_image(self, data: bytes) -> None:
+        if self.scene.image_due(header_stamp_ns(data)):
+            self.scene.image(deserialize_message(data, Image))
 
     def on_avatar(self, msg) -> None:
         self.scene.avatar(msg)

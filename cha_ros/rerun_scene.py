@@ -278,12 +278,14 @@ class RerunScene:
         self.recording.log(CAMERA, rr.Pinhole(image_from_camera=shown, resolution=self.shown_image_size,
                                               camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5))
 
+    def image_due(self, stamp_ns: int) -> bool:
+        """Whether a camera image stamped stamp_ns would be logged (images on, the image rate)."""
+        return self.settings.log_images and due(stamp_ns, self.last_image_ns, self.settings.image_rate_hz)
+
     def image(self, msg) -> bool:
         """Logs the camera image (JPEG) unless the image rate says skip; True if logged."""
-        if not self.settings.log_images:
-            return False
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        if not due(stamp_ns, self.last_image_ns, self.settings.image_rate_hz):
+        if not self.image_due(stamp_ns):
             return False
         pixels = image_to_array(msg)
         shown = downscale(pixels, self.settings.image_max_side)

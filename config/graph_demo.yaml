@@ -73,8 +73,10 @@ nodes:
   - name: dynamics
     module: cha_ros.dynamics_node
 
+  # The viewer is not on the per-frame path: below the stream's nodes when the cores are short.
   - name: rerun_bridge
     module: cha_ros.rerun_bridge
+    nice: 5
     params:
       output: out/demo.rrd
 
@@ -84,5 +86,5 @@ nodes:
       output: out/session
       log_clock: system
       topics: [/camera/image_raw, /camera/camera_info, /recorded/body_params, /body_params, /keyframes,
-               /canonical_mesh, /labelled_mesh, /segmented_avatar, /avatar, /avatar_frame, /avatar_marker,
-               /diagnostics]
+               /canonical_mesh, /labelled_mesh, /segmented_avatar, /avatar, /preview_avatar,
+               /avatar_frame, /diagnostics]

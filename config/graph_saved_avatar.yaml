@@ -38,6 +38,7 @@ nodes:
     when: estimated_body
     params:
       backend: mediapipe
+      mediapipe.model: lite
 
   - name: frame_selector
     module: cha_ros.selection_node
@@ -46,8 +47,10 @@ nodes:
   - name: dynamics
     module: cha_ros.dynamics_node
 
+  # The viewer is not on the per-frame path: below the stream's nodes when the cores are short.
   - name: rerun_bridge
     module: cha_ros.rerun_bridge
+    nice: 5
     params:
       output: out/demo.rrd
 
@@ -57,4 +60,4 @@ nodes:
       output: out/session
       log_clock: system
       topics: [/camera/image_raw, /camera/camera_info, /recorded/body_params, /body_params, /keyframes, /avatar,
-               /avatar_frame, /avatar_marker, /diagnostics]
+               /preview_avatar, /avatar_frame, /diagnostics]

@@ -50,7 +50,7 @@ def read_frames(session: Path, with_effects: bool = False) -> dict:
 
 
 def input_stamps(bag: Path, topic: str) -> list[int]:
-    from cha_ros.latency import header_stamp_ns
+    from cha_ros.conversions import header_stamp_ns
     from cha_ros.bag import BagReader
 
     return [header_stamp_ns(raw) for _, _, _, raw in BagReader(bag).messages([topic])]

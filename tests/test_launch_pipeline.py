@@ -109,7 +109,7 @@ def test_recovered_avatar_is_saved_clear_of_the_body_and_near_the_true_garments(
 def test_pass_two_animates_the_reconstructed_avatar_near_the_ground_truth(pipeline_run, accuracy):
     from cha_ros.bag import BagReader
     from cha_ros.conversions import avatar_frame_vertices, avatar_from_msg, stamp_to_ns
-    from cha_ros.latency import header_stamp_ns
+    from cha_ros.conversions import header_stamp_ns
 
     _, messages, _ = pipeline_run
     avatar = avatar_from_msg(messages["/avatar"][-1])

@@ -116,13 +116,13 @@ class AnimatorConfig:
     plan_measurements: bool = setting(True, "network solvers: give the effects planner the drape deviation of "
                                             "tight garments, the posed layer gaps and the camera (off: it sees "
                                             "the motion only)")
-    garment_threads: int = setting(2, "simulated garments the network steps at once, each on its own thread "
-                                      "(ClothDynamics.garment_threads; 2 garments on 2 cores: 8k vertices in "
-                                      "31 ms instead of 53)")
-    batch_garments: bool = setting(False, "one network call on all simulated garments' graphs side by side (features "
-                                          "and projections still on garment_threads threads): the per-call cost "
-                                          "once; with garment_threads 1, 10 % faster at the eighth/quarter tiers, "
-                                          "slower at full (`cha bench tiers --batch`)")
+    garment_threads: int = setting(1, "simulated garments the network steps at once, each on its own thread "
+                                      "(ClothDynamics.garment_threads). 1 in a graph, whose other nodes use the other "
+                                      "core; 2 on an idle 2-core machine: 8k vertices in 69 ms instead of 83")
+    batch_garments: bool = setting(True, "one network call on all simulated garments' graphs side by side (features "
+                                         "and projections on garment_threads threads): the per-call cost once. With "
+                                         "one garment thread 10 % faster at the quarter/eighth tiers the live graph "
+                                         "runs (`cha bench tiers --batch / --no-batch`), slower at full")
 
     def __post_init__(self) -> None:
         self.validate()
