@@ -38,7 +38,6 @@ nodes:
     when: estimated_body
     params:
       backend: mediapipe
-      mediapipe.model: lite
 
   - name: frame_selector
     module: cha_ros.selection_node
