@@ -8,10 +8,17 @@ Backends (parameter `backend`):
   landmarks fitted by the default anny body), in the camera optical frame; intrinsics come
   from `camera/camera_info` when it is published (pinhole), else an assumed field of view
   (weak perspective for square images). Frames without a detected person are dropped.
+  Detection runs on a worker thread, always on the newest image; an image that arrives while it
+  is busy gets the parameters predicted at its stamp from the last two detections
+  (`mediapipe.predict_between`, cha_core.hps.predict: confidence 0, so no keyframe is chosen from
+  it), so a camera faster than the detector still gives every image a body. Estimates are
+  published in stamp order (a detection that finishes after a later image's prediction only
+  feeds the predictor); /diagnostics counts detected and predicted images.
 """
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from collections import deque
 
@@ -22,8 +29,8 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from cha_core.hps import BodyEstimate, ReplayStore
 from cha_ros.conversions import body_params_from_msg, body_params_to_msg, image_to_array, stamp_to_ns
-from cha_ros.node_tools import (NEWEST_ONLY, RELIABLE_QUEUE, SENSOR_STREAM, Diagnostics, declare, declare_config,
-                               guarded, run_node)
+from cha_ros.node_tools import (NEWEST_ONLY, RELIABLE_QUEUE, SENSOR_STREAM, Diagnostics, LatestWorker, declare,
+                               declare_config, guarded, run_node)
 
 BACKENDS = ("replay", "mediapipe")
 CAMERA_QOS = {"reliable": NEWEST_ONLY, "best_effort": SENSOR_STREAM}
@@ -103,9 +110,15 @@ class HpsNode(Node):
 
     def _init_mediapipe(self, config) -> None:
         from cha_core.hps.mediapipe_backend import MediaPipeHps
+        from cha_core.hps.predict import BodyPredictor
 
         self.camera_matrix: np.ndarray | None = None
         self.estimator = MediaPipeHps(config)
+        self.predictor = BodyPredictor(config.prediction) if config.predict_between else None
+        self.detected = self.predicted = self.skipped = 0
+        self.last_published_ns: int | None = None
+        self.publish_lock = threading.Lock()
+        self.detector = LatestWorker("detector", self.detect, lambda error: self.diagnostics.drop("image", str(error)))
         self.create_subscription(CameraInfo, "camera/camera_info",
                                  guarded(self.diagnostics, "camera_info", self.on_camera_info), NEWEST_ONLY)
 
@@ -117,15 +130,50 @@ class HpsNode(Node):
 
     def on_image_mediapipe(self, msg: Image) -> None:
         image = image_to_array(msg)
-        frame_id = msg.header.frame_id or "camera"
-        frame = self.estimator.estimate(image, intrinsics=self.camera_matrix, frame_id=frame_id)
-        if frame is None:
-            self.diagnostics.drop("image", f"no person detected in the image at stamp {stamp_to_ns(msg.header.stamp)} ns")
+        if not self.detector.busy and self.detector.pending is None:
+            self.detector.submit((image, msg.header.stamp, msg.header.frame_id or "camera", self.camera_matrix))
             return
-        self.publisher.publish(estimate_to_msg(frame.estimate, msg.header.stamp))
-        self.published += 1
-        self.diagnostics.ok(published=self.published, detect_ms=round(frame.detect_ms, 1),
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        estimate = None if self.predictor is None else self.predictor.predict(stamp_ns * 1e-9)
+        if estimate is None:
+            self.skipped += 1  # the detector is busy and there is nothing to predict from
+            return
+        if self._publish_in_order(estimate, msg.header.stamp):
+            self.predicted += 1
+
+    def detect(self, _, item) -> None:
+        """Detector thread: estimate one image, feed the predictor, publish unless a later image was."""
+        image, stamp, frame_id, camera_matrix = item
+        stamp_ns = stamp_to_ns(stamp)
+        frame = self.estimator.estimate(image, intrinsics=camera_matrix, frame_id=frame_id)
+        if frame is None:
+            if self.predictor is not None:
+                self.predictor.reset()  # no person: nothing to carry on from
+            self.diagnostics.drop("image", f"no person detected in the image at stamp {stamp_ns} ns")
+            return
+        if self.predictor is not None:
+            self.predictor.add(stamp_ns * 1e-9, frame.estimate)
+        if self._publish_in_order(frame.estimate, stamp):
+            self.detected += 1
+        self.diagnostics.ok(published=self.published, detected=self.detected, predicted=self.predicted,
+                            skipped_busy=self.skipped, detect_ms=round(frame.detect_ms, 1),
                             fit_ms=round(frame.fit_ms, 1), full_fit=frame.full_fit)
+
+    def _publish_in_order(self, estimate: BodyEstimate, stamp) -> bool:
+        """Publish unless an estimate with a later stamp went out already (the dynamics needs increasing stamps)."""
+        stamp_ns = stamp_to_ns(stamp)
+        with self.publish_lock:
+            if self.last_published_ns is not None and stamp_ns <= self.last_published_ns:
+                return False
+            self.last_published_ns = stamp_ns
+            self.publisher.publish(estimate_to_msg(estimate, stamp))
+            self.published += 1
+        return True
+
+    def destroy_node(self) -> None:
+        if hasattr(self, "detector"):
+            self.detector.stop()
+        super().destroy_node()
 
     def on_recorded(self, msg: BodyParams) -> None:
         self.store.add(stamp_to_ns(msg.header.stamp), estimate_from_msg(msg))

@@ -162,3 +162,59 @@ def test_hps_node_mediapipe_backend_publishes_body_params(rclpy_context, rendere
         node.estimator.close()
         node.destroy_node()
         probe.destroy_node()
+
+
+@needs_mediapipe
+def test_images_that_arrive_while_the_detector_is_busy_get_predicted_parameters_in_stamp_order(
+        rclpy_context, rendered):
+    import time
+
+    import rclpy
+    from cha_msgs.msg import BodyParams
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from cha_ros.conversions import array_to_image, ns_to_stamp, stamp_to_ns
+    from cha_ros.hps_node import HpsNode
+    from cha_ros.node_tools import RELIABLE_QUEUE
+
+    node = HpsNode(context=rclpy_context, parameter_overrides=[Parameter("backend", value="mediapipe")])
+    probe = rclpy.create_node("hps_probe", context=rclpy_context)
+    received = []
+    probe.create_subscription(BodyParams, "body_params", received.append, RELIABLE_QUEUE)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+
+    def spin_until(condition, timeout=20.0):
+        deadline = time.monotonic() + timeout
+        while not condition() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+        return condition()
+
+    def image(index):
+        msg = array_to_image(rendered[0.0][min(index, len(rendered[0.0]) - 1)].image, frame_id="camera")
+        msg.header.stamp = ns_to_stamp(1_000_000_000 + index * 33_333_333)
+        return msg
+
+    try:
+        assert spin_until(lambda: node.publisher.get_subscription_count() > 0)
+        node.on_image_mediapipe(image(0))
+        assert spin_until(lambda: node.detected == 1 and not node.detector.busy), "the first image was not detected"
+        for index in range(1, 5):  # back to back: the detector (tens of ms) is busy with the first of them
+            node.on_image_mediapipe(image(index))
+        assert spin_until(lambda: not node.detector.busy and len(received) >= node.published)
+        assert node.predicted >= 1 and node.detected + node.predicted == node.published == len(received)
+        stamps = [stamp_to_ns(msg.header.stamp) for msg in received]
+        assert stamps == sorted(set(stamps)), "estimates out of stamp order"
+        for msg in received:
+            predicted = msg.confidence == 0.0
+            assert predicted == (not any(msg.joint_confidence)), "a prediction observed nothing, a detection something"
+            assert np.all(np.isfinite(msg.body_pose)) and np.all(np.isfinite(msg.transl))
+        assert received[0].confidence > 0.0
+    finally:
+        executor.shutdown()
+        node.detector.stop()
+        node.estimator.close()
+        node.destroy_node()
+        probe.destroy_node()

@@ -29,6 +29,7 @@ from cha_core.body.smplx_layout import SmplxParams
 from cha_core.hps.fitting import (FIT_LANDMARKS, LANDMARK_INDEX, MEDIAPIPE_LANDMARKS, BodyKeypointModel, FitConfig,
                                   FitResult, KeypointFitter, keypoint_model_from_avatar, landmark_targets,
                                   landmarks_to_smplx)
+from cha_core.hps.predict import PredictionConfig
 from cha_core.hps.refine import RefineConfig, RefinedPose, SilhouetteRefiner
 from cha_core.hps.replay import CAMERA_PINHOLE, CAMERA_WEAK_PERSPECTIVE, BodyEstimate
 
@@ -144,6 +145,11 @@ class HpsConfig:
                                              "(cha_core.hps.refine; needs segmentation)")
     fit: FitConfig = setting(factory=FitConfig, description="the keypoint fit of the body model")
     refine: RefineConfig = setting(factory=RefineConfig, description="the silhouette refinement")
+    predict_between: bool = setting(True, "live: images that arrive while the detector is busy get body parameters "
+                                          "predicted from the last two detections (cha_core.hps.predict; off: "
+                                          "they are dropped)")
+    prediction: PredictionConfig = setting(factory=PredictionConfig, description="the prediction between "
+                                                                                  "detections")
 
 
 @dataclass
