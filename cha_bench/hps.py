@@ -6,7 +6,9 @@ cha_core.render with a seeded AppearanceSampler from an orbit camera at several 
 camera frame. Each (clip, yaw) sequence runs as video (tracking, warm-started fits between
 keyframes). Reported: detection rate; MPJPE in mm of the fitted joints (pelvis-aligned, and
 after Procrustes) and of the raw landmark->SMPL-X mapping; PCK@50 mm (after Procrustes);
-yaw error; ms/frame of detection, full fits and warm fits. Writes out/bench/hps.png (errors
+yaw error; ms/frame of detection, full fits and warm fits; and what predicting the images between
+detections costs (cha_core.hps.predict: joint error of predicted frames on the clips' true
+parameters, detections at 15 and 10 Hz). Writes out/bench/hps.png (errors
 per yaw, one rendered frame with the fit overlaid) and out/bench/hps_messi.png (the fitted
 body on opencv-doc's messi5.jpg) plus hps_astronaut.png (skimage.data.astronaut()).
 """
@@ -150,6 +152,46 @@ def run_photo(backend, image: np.ndarray, path: Path, title: str):
     return frame
 
 
+PREDICT_EVERY = (2, 3)
+"""Detect every k-th image of a 30 Hz camera (15 and 10 Hz detections) in the prediction table."""
+
+
+def prediction_rows(clip_names: list[str], skeleton) -> list[dict]:
+    """What predicting between detections costs (cha_core.hps.predict), on the clips' true parameters:
+    detections every k-th frame (perfect ones, so only the prediction's own error counts), the frames
+    between predicted from the last two; joint error (mm, with the root motion) of the predicted frames."""
+    import torch
+
+    from cha_core.body.smplx_adapter import smplx_joint_positions
+    from cha_core.hps import BodyEstimate
+    from cha_core.hps.predict import BodyPredictor
+    from cha_core.motion.library import OUTPUT_FPS, load_clip
+
+    def joints(params):
+        tensor = lambda value: torch.as_tensor(np.asarray(value, np.float64))[None]
+        return smplx_joint_positions(skeleton, tensor(params.global_orient), tensor(params.body_pose),
+                                     transl=tensor(params.transl))[0].numpy()
+
+    rows = []
+    for name in clip_names:
+        clip = load_clip(name)
+        truth = [clip.params(index) for index in range(clip.frame_count)]
+        true_joints = [joints(params) for params in truth]
+        for every in PREDICT_EVERY:
+            predictor, errors = BodyPredictor(), []
+            for index, params in enumerate(truth):
+                stamp = index / OUTPUT_FPS
+                if index % every == 0:
+                    predictor.add(stamp, BodyEstimate(params=params))
+                elif index > every:
+                    predicted = predictor.predict(stamp).params
+                    errors.append(1000.0 * np.linalg.norm(joints(predicted) - true_joints[index], axis=1).mean())
+            rows.append({"clip": name, "rate": f"{OUTPUT_FPS / every:.0f} Hz", "frames": len(errors),
+                         "mean": float(np.mean(errors)), "p95": float(np.percentile(errors, 95)),
+                         "max": float(np.max(errors))})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cha bench hps", description=__doc__.splitlines()[0])
     parser.add_argument("--clips", nargs="+", default=list(DEFAULT_CLIPS), help="motion clips (cha motion list)")
@@ -220,6 +262,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ms/frame: detection {np.median([row['detect_ms'] for row in detected]):.1f} (median), "
               f"full fit {np.median([row['fit_ms'] for row in full]) if full else float('nan'):.1f} ({len(full)}), "
               f"warm fit {np.median([row['fit_ms'] for row in warm]) if warm else float('nan'):.1f} ({len(warm)})")
+
+    prediction = prediction_rows(args.clips, scene.avatar.skeleton)
+    print(f"\nprediction between detections (30 Hz camera, detections every 2nd / 3rd frame, true parameters as the "
+          f"detections): joint error of the predicted frames, mm")
+    print(format_table([Column("clip", "clip", width=18, align="<"), Column("detections", "rate", width=10),
+                        Column("predicted", "frames", "d", 9), Column("mean", "mean", ".1f", 6),
+                        Column("p95", "p95", ".1f", 6), Column("max", "max", ".1f", 6)], prediction, rule=False))
 
     with saved_figure(args.out / "hps.png", 1, 2, dpi=120, figsize=(11, 4.5)) as (_, axes):
         yaws = [yaw for yaw in args.yaws if per_yaw[yaw]]

@@ -11,8 +11,8 @@ with α clamped to [0, max_horizon_s / (s₂ − s₁)], so a prediction never r
 last detection than `max_horizon_s` (beyond it the body holds its extrapolated pose); shape,
 face and hands hold the last detection's values. A predicted estimate carries confidence 0 and
 joint confidences 0 (nothing of it was observed in its image): the frame selector never takes it
-as a keyframe, and consumers can tell it apart. `cha bench hps --predict-every K` measures what it
-costs in joint error against detecting every frame.
+as a keyframe, and consumers can tell it apart. `cha bench hps` prints what it costs: the joint
+error of predicted frames on motion clips, with detections at 15 and 10 Hz.
 """
 from __future__ import annotations
 
