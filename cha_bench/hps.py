@@ -36,6 +36,19 @@ BODY_CENTRE = np.array([0.0, -0.1, 0.0])
 """Orbit target (canonical frame, pelvis at the origin): a little below the pelvis."""
 
 
+def skeleton_joints(skeleton, params: SmplxParams) -> np.ndarray:
+    """(22, 3) SMPL-X body joints of the skeleton driven by params (with its translation), m."""
+    import torch
+
+    from cha_core.body.smplx_adapter import smplx_joint_positions
+
+    def tensor(value):
+        return torch.as_tensor(np.asarray(value, np.float64))[None]
+
+    return smplx_joint_positions(skeleton, tensor(params.global_orient), tensor(params.body_pose),
+                                 transl=tensor(params.transl))[0].numpy()
+
+
 @dataclass
 class RenderedFrame:
     """A rendered frame with ground truth in the camera optical frame: joints (22, 3), yaw (rad)."""
@@ -63,18 +76,13 @@ class BodyScene:
         self.renderer.release()
 
     def render(self, params: SmplxParams, yaw: float, size: int = 512, distance: float = 3.0) -> RenderedFrame:
-        import torch
-
-        from cha_core.body.smplx_adapter import smplx_joint_positions
         from cha_core.render import Mesh, orbit_camera
 
         body, _ = self.poser.pose(params)
         camera = orbit_camera(BODY_CENTRE + params.transl, yaw, distance, size, size)
         output = self.renderer.render([Mesh(body, self.avatar.body.faces, two_sided=False)], camera,
                                       self.sampler.sample(), channels=("rgb",))
-        tensor = lambda value: torch.as_tensor(np.asarray(value, np.float64))[None]
-        joints = smplx_joint_positions(self.avatar.skeleton, tensor(params.global_orient), tensor(params.body_pose),
-                                       transl=tensor(params.transl))[0].numpy()
+        joints = skeleton_joints(self.avatar.skeleton, params)
         rotation = camera.rotation @ Rotation.from_rotvec(params.global_orient).as_matrix()
         yaw_camera = yaw_from_global_orient(Rotation.from_matrix(rotation).as_rotvec(), "camera")
         return RenderedFrame(output.rgb, camera.to_camera(joints), yaw_camera, np.asarray(camera.intrinsics))
@@ -160,23 +168,15 @@ def prediction_rows(clip_names: list[str], skeleton) -> list[dict]:
     """What predicting between detections costs (cha_core.hps.predict), on the clips' true parameters:
     detections every k-th frame (perfect ones, so only the prediction's own error counts), the frames
     between predicted from the last two; joint error (mm, with the root motion) of the predicted frames."""
-    import torch
-
-    from cha_core.body.smplx_adapter import smplx_joint_positions
     from cha_core.hps import BodyEstimate
     from cha_core.hps.predict import BodyPredictor
     from cha_core.motion.library import OUTPUT_FPS, load_clip
-
-    def joints(params):
-        tensor = lambda value: torch.as_tensor(np.asarray(value, np.float64))[None]
-        return smplx_joint_positions(skeleton, tensor(params.global_orient), tensor(params.body_pose),
-                                     transl=tensor(params.transl))[0].numpy()
 
     rows = []
     for name in clip_names:
         clip = load_clip(name)
         truth = [clip.params(index) for index in range(clip.frame_count)]
-        true_joints = [joints(params) for params in truth]
+        true_joints = [skeleton_joints(skeleton, params) for params in truth]
         for every in PREDICT_EVERY:
             predictor, errors = BodyPredictor(), []
             for index, params in enumerate(truth):
@@ -185,7 +185,8 @@ def prediction_rows(clip_names: list[str], skeleton) -> list[dict]:
                     predictor.add(stamp, BodyEstimate(params=params))
                 elif index > every:
                     predicted = predictor.predict(stamp).params
-                    errors.append(1000.0 * np.linalg.norm(joints(predicted) - true_joints[index], axis=1).mean())
+                    errors.append(1000.0 * np.linalg.norm(skeleton_joints(skeleton, predicted) - true_joints[index],
+                                                         axis=1).mean())
             rows.append({"clip": name, "rate": f"{OUTPUT_FPS / every:.0f} Hz", "frames": len(errors),
                          "mean": float(np.mean(errors)), "p95": float(np.percentile(errors, 95)),
                          "max": float(np.max(errors))})
@@ -264,8 +265,8 @@ def main(argv: list[str] | None = None) -> int:
               f"warm fit {np.median([row['fit_ms'] for row in warm]) if warm else float('nan'):.1f} ({len(warm)})")
 
     prediction = prediction_rows(args.clips, scene.avatar.skeleton)
-    print(f"\nprediction between detections (30 Hz camera, detections every 2nd / 3rd frame, true parameters as the "
-          f"detections): joint error of the predicted frames, mm")
+    print("\nprediction between detections (30 Hz camera, detections every 2nd / 3rd frame, true parameters as the "
+          "detections): joint error of the predicted frames, mm")
     print(format_table([Column("clip", "clip", width=18, align="<"), Column("detections", "rate", width=10),
                         Column("predicted", "frames", "d", 9), Column("mean", "mean", ".1f", 6),
                         Column("p95", "p95", ".1f", 6), Column("max", "max", ".1f", 6)], prediction, rule=False))
