@@ -8,12 +8,12 @@ Backends (parameter `backend`):
   landmarks fitted by the default anny body), in the camera optical frame; intrinsics come
   from `camera/camera_info` when it is published (pinhole), else an assumed field of view
   (weak perspective for square images). Frames without a detected person are dropped.
-  Detection runs on a worker thread, always on the newest image; an image that arrives while it
-  is busy gets the parameters predicted at its stamp from the last two detections
+  Detection runs on a worker thread, on an image that arrives while it is idle; an image that
+  arrives while it is busy gets the parameters predicted at its stamp from the last two detections
   (`mediapipe.predict_between`, cha_core.hps.predict: confidence 0, so no keyframe is chosen from
-  it), so a camera faster than the detector still gives every image a body. Estimates are
-  published in stamp order (a detection that finishes after a later image's prediction only
-  feeds the predictor); /diagnostics counts detected and predicted images.
+  it), published right after the running detection (up to WAITING_IMAGES held; an older one is
+  predicted at once), so a camera faster than the detector still gives every image a body, in
+  stamp order; /diagnostics counts detected and predicted images.
 """
 from __future__ import annotations
 
@@ -33,6 +33,8 @@ from cha_ros.node_tools import (NEWEST_ONLY, RELIABLE_QUEUE, SENSOR_STREAM, Diag
                                declare_config, guarded, run_node)
 
 BACKENDS = ("replay", "mediapipe")
+WAITING_IMAGES = 3
+"""Images held for the running detection (predicted once it lands); an older one is predicted at once."""
 CAMERA_QOS = {"reliable": NEWEST_ONLY, "best_effort": SENSOR_STREAM}
 
 
@@ -117,6 +119,8 @@ class HpsNode(Node):
         self.predictor = BodyPredictor(config.prediction) if config.predict_between else None
         self.detected = self.predicted = self.skipped = 0
         self.last_published_ns: int | None = None
+        self.detecting = False
+        self.waiting: deque = deque(maxlen=WAITING_IMAGES)  # stamps of images that came while detecting
         self.publish_lock = threading.Lock()
         self.detector = LatestWorker("detector", self.detect, lambda error: self.diagnostics.drop("image", str(error)))
         self.create_subscription(CameraInfo, "camera/camera_info",
@@ -130,44 +134,65 @@ class HpsNode(Node):
 
     def on_image_mediapipe(self, msg: Image) -> None:
         image = image_to_array(msg)
-        if not self.detector.busy and self.detector.pending is None:
-            self.detector.submit((image, msg.header.stamp, msg.header.frame_id or "camera", self.camera_matrix))
-            return
-        stamp_ns = stamp_to_ns(msg.header.stamp)
-        estimate = None if self.predictor is None else self.predictor.predict(stamp_ns * 1e-9)
-        if estimate is None:
-            self.skipped += 1  # the detector is busy and there is nothing to predict from
-            return
-        if self._publish_in_order(estimate, msg.header.stamp):
-            self.predicted += 1
+        with self.publish_lock:
+            if not self.detecting:
+                self.detecting = True
+                self.detector.submit((image, msg.header.stamp, msg.header.frame_id or "camera", self.camera_matrix))
+                return
+            if self.predictor is None:
+                self.skipped += 1  # the detector is busy and nothing is predicted
+                return
+            if len(self.waiting) == self.waiting.maxlen:
+                self._publish_prediction(self.waiting.popleft())  # a long detection: do not hold images longer
+            self.waiting.append(msg.header.stamp)
 
     def detect(self, _, item) -> None:
-        """Detector thread: estimate one image, feed the predictor, publish unless a later image was."""
+        """Detector thread: estimate one image; then (also when it raises) feed the predictor, publish it
+        and the predictions of the images that arrived meanwhile, in stamp order."""
         image, stamp, frame_id, camera_matrix = item
-        stamp_ns = stamp_to_ns(stamp)
-        frame = self.estimator.estimate(image, intrinsics=camera_matrix, frame_id=frame_id)
+        frame = None
+        try:
+            frame = self.estimator.estimate(image, intrinsics=camera_matrix, frame_id=frame_id)
+        finally:
+            self._publish_detection(frame, stamp)
         if frame is None:
-            if self.predictor is not None:
-                self.predictor.reset()  # no person: nothing to carry on from
-            self.diagnostics.drop("image", f"no person detected in the image at stamp {stamp_ns} ns")
+            self.diagnostics.drop("image", f"no person detected in the image at stamp {stamp_to_ns(stamp)} ns")
             return
-        if self.predictor is not None:
-            self.predictor.add(stamp_ns * 1e-9, frame.estimate)
-        if self._publish_in_order(frame.estimate, stamp):
-            self.detected += 1
         self.diagnostics.ok(published=self.published, detected=self.detected, predicted=self.predicted,
                             skipped_busy=self.skipped, detect_ms=round(frame.detect_ms, 1),
                             fit_ms=round(frame.fit_ms, 1), full_fit=frame.full_fit)
 
-    def _publish_in_order(self, estimate: BodyEstimate, stamp) -> bool:
-        """Publish unless an estimate with a later stamp went out already (the dynamics needs increasing stamps)."""
-        stamp_ns = stamp_to_ns(stamp)
+    def _publish_detection(self, frame, stamp) -> None:
         with self.publish_lock:
-            if self.last_published_ns is not None and stamp_ns <= self.last_published_ns:
-                return False
-            self.last_published_ns = stamp_ns
-            self.publisher.publish(estimate_to_msg(estimate, stamp))
-            self.published += 1
+            if frame is None:
+                if self.predictor is not None:
+                    self.predictor.reset()  # no person (or a failed estimate): nothing to carry on from
+            else:
+                if self.predictor is not None:
+                    self.predictor.add(stamp_to_ns(stamp) * 1e-9, frame.estimate)
+                if self._publish_in_order(frame.estimate, stamp):
+                    self.detected += 1
+            while self.waiting:
+                self._publish_prediction(self.waiting.popleft())
+            self.detecting = False
+
+    def _publish_prediction(self, stamp) -> None:
+        """(publish_lock held) The predicted estimate of an image that came while the detector was busy."""
+        estimate = self.predictor.predict(stamp_to_ns(stamp) * 1e-9)
+        if estimate is None:
+            self.skipped += 1  # no detection to predict from yet
+        elif self._publish_in_order(estimate, stamp):
+            self.predicted += 1
+
+    def _publish_in_order(self, estimate: BodyEstimate, stamp) -> bool:
+        """(publish_lock held) Publish unless an estimate with a later stamp went out already (the
+        dynamics needs increasing stamps)."""
+        stamp_ns = stamp_to_ns(stamp)
+        if self.last_published_ns is not None and stamp_ns <= self.last_published_ns:
+            return False
+        self.last_published_ns = stamp_ns
+        self.publisher.publish(estimate_to_msg(estimate, stamp))
+        self.published += 1
         return True
 
     def destroy_node(self) -> None:

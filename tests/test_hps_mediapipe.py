@@ -200,11 +200,12 @@ def test_images_that_arrive_while_the_detector_is_busy_get_predicted_parameters_
     try:
         assert spin_until(lambda: node.publisher.get_subscription_count() > 0)
         node.on_image_mediapipe(image(0))
-        assert spin_until(lambda: node.detected == 1 and not node.detector.busy), "the first image was not detected"
+        assert spin_until(lambda: node.detected == 1 and not node.detecting), "the first image was not detected"
         for index in range(1, 5):  # back to back: the detector (tens of ms) is busy with the first of them
             node.on_image_mediapipe(image(index))
-        assert spin_until(lambda: not node.detector.busy and len(received) >= node.published)
-        assert node.predicted >= 1 and node.detected + node.predicted == node.published == len(received)
+        assert spin_until(lambda: not node.detecting and len(received) >= node.published)
+        # every image has its estimate: the first and the second detected, the three that came meanwhile predicted
+        assert (node.detected, node.predicted) == (2, 3) and node.published == len(received) == 5
         stamps = [stamp_to_ns(msg.header.stamp) for msg in received]
         assert stamps == sorted(set(stamps)), "estimates out of stamp order"
         for msg in received:
