@@ -28,6 +28,7 @@ from rclpy.serialization import serialize_message
 from tqdm import tqdm
 
 from cha_bench.common import REPO_ROOT, SHARED_DATA, Column, format_table, missing_data
+from cha_bench.real import read_video
 from cha_ros.bag import BagReader, BagWriter
 from cha_ros.bag_player import decoded_image_topics
 from cha_ros.conversions import array_to_image, ns_to_stamp
@@ -124,20 +125,6 @@ def rewrite_bag(bag: Path, output: Path, images: str, only_images: bool = False)
     return sum(path.stat().st_size for path in output.iterdir())
 
 
-def video_frames(video: Path) -> list:
-    """(H, W, 3) RGB frames of a video file; [] where it is absent."""
-    if not video.is_file():
-        return []
-    capture = cv2.VideoCapture(str(video))
-    frames = []
-    while True:
-        ok, frame = capture.read()
-        if not ok:
-            break
-        frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
-    capture.release()
-    return frames
-
 
 def write_camera_bag(frames: list, output: Path) -> Path:
     """A camera-only bag of frames at LIVE_HZ (raw sensor_msgs/Image)."""
@@ -229,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.bag}: no messages", file=sys.stderr)
         return 1
     folder = args.out / "viewer"
-    real_frames = video_frames(args.video)
+    real_frames = read_video(args.video) if args.video.is_file() else []
     rows = rrd_rows(args.bag, folder, minutes, real_frames) + bag_rows(args.bag, folder, minutes, real_frames)
     print(format_table([Column("recording", "what", align="<"), Column("setting", "detail", align="<"),
                         Column("meshes", "meshes", "d"), Column("images", "images", "d"),
