@@ -22,7 +22,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import rerun as rr
 from rclpy.serialization import serialize_message
 from tqdm import tqdm
