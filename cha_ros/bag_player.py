@@ -278,6 +278,10 @@ class BagPlayer(Node):
         paced_stamp = None
         last_report = time.monotonic()
         paced = paced and self.pace_subscription is not None
+        if paced:
+            # a pass repeats the stamps of the one before: only outputs of this pass count (an earlier
+            # pass's output for the same stamp, e.g. the body preview while the avatar was built, does not)
+            self.paced_stamps.clear()
         for topic, _, log_time_ns, data in self.reader.messages(list(self.topics)):
             if time.monotonic() >= deadline_s:
                 break

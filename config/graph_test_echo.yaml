@@ -15,3 +15,4 @@ nodes:
     module: cha_ros.recorder
     params:
       topics: [/camera/image, /echo, /avatar]
+      images: raw  # the tests compare the replayed pixels exactly

@@ -304,7 +304,7 @@ def test_killed_node_restarts_and_streams_again_from_the_latched_avatar(rclpy_co
                                                                         clothed_avatar):
     probe = Probe(rclpy_context, executor, avatar_topic=True)
     probe.avatar.publish(avatar_to_msg(clothed_avatar))
-    parameters = ("solver:=skinning", "up:=[0.0,1.0,0.0]")
+    parameters = ("solver:=skinning", "up:=[0.0,1.0,0.0]", "preview_body_avatar:=none")
     node = NodeProcess(ros_env, *parameters)
     sent = [0]
 
