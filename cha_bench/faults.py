@@ -27,7 +27,7 @@ STREAM_GOAL_S = 2.0
 FIRST_FRAME_TIMEOUT_S = 120.0
 BACK_TIMEOUT_S = 60.0
 SETTLE_S = 5.0
-KILL_ORDER = ("dynamics", "avatar_store", "hps", "frame_selector", "rerun_bridge", "recorder", "bag_player")
+KILL_ORDER = ("dynamics", "avatar_store", "hps", "rerun_bridge", "recorder", "bag_player")
 
 
 @dataclass

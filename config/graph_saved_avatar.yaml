@@ -1,5 +1,5 @@
-# Streaming a saved avatar: camera (or bag) -> HPS -> frame selector, saved avatar file ->
-# dynamics (posed body + simulated garments) -> rerun, everything recorded. The avatar is
+# Streaming a saved avatar: camera (or bag) -> HPS, saved avatar file -> dynamics (posed body +
+# simulated garments) -> rerun, everything recorded (no keyframes: nothing is built here). The avatar is
 # built once (config/graph_demo.yaml saves every reconstructed avatar under out/avatars) and
 # loaded here for every later session.
 #   cha launch config/graph_saved_avatar.yaml --bag bags/demo              (replay, sim time)
@@ -16,9 +16,9 @@ nodes:
     params:
       bag: ${bag}
       start_delay_s: 1.0
-      # hps, frame_selector, rerun_bridge and recorder on the images; frame_selector,
-      # dynamics and recorder on body_params; rerun_bridge and recorder on avatar_frame.
-      wait_for_subscribers: [/camera/image_raw:4, /recorded/body_params, /body_params:3, /avatar_frame:2]
+      # hps, rerun_bridge and recorder on the images; dynamics, rerun_bridge and recorder on
+      # body_params; rerun_bridge and recorder on avatar_frame.
+      wait_for_subscribers: [/camera/image_raw:3, /recorded/body_params, /body_params:3, /avatar_frame:2]
       wait_timeout_s: 20.0
 
   - name: avatar_store
@@ -38,9 +38,6 @@ nodes:
     when: estimated_body
     params:
       backend: mediapipe
-
-  - name: frame_selector
-    module: cha_ros.selection_node
 
   # Garments by the dynamics network + global optimisation (AnimatorConfig's defaults: `cha params dynamics`).
   - name: dynamics

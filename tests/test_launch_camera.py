@@ -41,9 +41,9 @@ def test_live_camera_topic_streams_avatar_frames(ros_env, rclpy_context, executo
     try:
         # generous bounds: the graph's processes start in seconds on a quiet machine, far slower on a loaded one
         deadline = time.monotonic() + 180
-        while node.count_subscribers("/test_camera/image") < 3 and time.monotonic() < deadline:
+        while node.count_subscribers("/test_camera/image") < 2 and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert node.count_subscribers("/test_camera/image") >= 3, "hps, frame_selector and recorder subscribe"
+        assert node.count_subscribers("/test_camera/image") >= 2, "hps and recorder subscribe"
         while node.count_subscribers("/avatar_frame") < 3 and time.monotonic() < deadline:
             time.sleep(0.1)
         # The photo at 5 Hz until two avatar frames came back (the second one tracked from the

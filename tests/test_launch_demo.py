@@ -129,21 +129,14 @@ def test_simulated_garments_move_differently_from_skinning_and_stay_out_of_the_b
         f"{100 * np.mean(inside):.2f} % of garment vertices inside the body (skinning: {100 * np.mean(inside_skinned):.2f} %)"
 
 
-def test_keyframes_cover_the_turn(demo_run):
-    from cha_ros.bag import BagReader
-
-    first, _, _ = demo_run
-    keyframe_sets = [BagReader.deserialize(t, raw) for _, t, _, raw in BagReader(first / "session").messages(["/keyframes"])]
-    assert keyframe_sets, "the frame selector published a KeyframeSet"
-    latest = keyframe_sets[-1]
-    assert len(latest.images) == 5 and len(latest.body_params) == 5
-    assert latest.max_gap < np.deg2rad(90.0)
-
-
 def test_rerun_recording_written(demo_run):
+    from helpers import rrd_rows
+
+    from cha_ros.rerun_scene import AVATAR
+
     first, _, _ = demo_run
-    recording = first / "demo.rrd"
-    assert recording.exists() and recording.stat().st_size > 1_000_000
+    positions = rrd_rows(first / "demo.rrd", f"/{AVATAR}/body", "Mesh3D:vertex_positions")
+    assert len(positions) >= 5 and all(len(frame) > 100 for frame in positions), "the avatar's body meshes"
 
 
 def test_replayed_session_gives_the_same_body_and_garments(demo_run):
