@@ -35,7 +35,8 @@ def test_video_input_plays_the_camera_node_into_mediapipe(tmp_path):
     assert camera["module"] == "cha_ros.video_source" and camera["exit_ends_graph"]
     assert camera["params"]["video"] == "/videos/clip.mp4" and camera["params"]["rate_hz"] == 25.0
     assert camera["params"]["max_size"] == 256 and camera["params"]["duration_s"] == 20.0
-    assert camera["params"]["wait_for_subscribers"] == ["/camera/image_raw:4", "/body_params:3", "/avatar_frame:2"]
+    # the player's list less the recorded parameters a camera does not publish
+    assert camera["params"]["wait_for_subscribers"] == ["/camera/image_raw:3", "/body_params:3", "/avatar_frame:2"]
     assert nodes["avatar_store"]["params"]["load"] == "bags/demo_avatar.npz"
     # every node runs in a graph launched without a bag (no `when` left to select on)
     assert [spec.name for spec in launcher.build_specs(graph)] == [node["name"] for node in graph["nodes"]]
