@@ -33,7 +33,8 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
 from cha_ros.conversions import get_message, header_stamp_ns
-from cha_ros.node_tools import LATCHED, NEWEST_ONLY, SENSOR_STREAM, Diagnostics, declare, guarded, run_node
+from cha_ros.node_tools import (LATCHED, NEWEST_ONLY, SENSOR_STREAM, Diagnostics, declare, declare_config, guarded,
+                               run_node)
 from cha_ros.rerun_scene import RerunScene, SceneSettings, mb_per_minute
 
 MODES = ("save", "serve", "connect")
@@ -53,19 +54,7 @@ class RerunBridge(Node):
                            "gRPC url of the viewer in 'connect' mode")
         self.grpc_port = declare(self, "grpc_port", 9876, "gRPC port of the served viewer ('serve' mode)")
         self.web_port = declare(self, "web_port", 9090, "HTTP port of the served web viewer ('serve' mode)")
-        defaults = SceneSettings()
-        settings = SceneSettings(
-            log_images=declare(self, "log_images", defaults.log_images, "log camera and keyframe images"),
-            image_max_side=declare(self, "image_max_side", defaults.image_max_side,
-                                   "images are downscaled to this longer side, px (0 = full size)"),
-            jpeg_quality=declare(self, "jpeg_quality", defaults.jpeg_quality, "JPEG quality of logged images, 1..100"),
-            image_rate_hz=float(declare(self, "image_rate_hz", defaults.image_rate_hz,
-                                        "camera images logged per second of stamp time, at most (0 = every image)")),
-            mesh_max_vertices=declare(self, "mesh_max_vertices", defaults.mesh_max_vertices,
-                                      "vertex budget of the shown avatar, body + garments (a level of detail; "
-                                      "0 = full meshes)"),
-            mesh_rate_hz=float(declare(self, "mesh_rate_hz", defaults.mesh_rate_hz,
-                                       "avatar meshes logged per second of stamp time, at most (0 = every frame)")))
+        settings = declare_config(self, SceneSettings)
         self.application_id = declare(self, "application_id", "cha_ros", "Rerun application id")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")

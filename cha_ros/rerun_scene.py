@@ -32,6 +32,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from cha_core.config import setting
 from cha_core.drive.mesh_lod import MeshLod, cluster_lod
 from cha_core.drive.mesh_ops import VertexNormals
 from cha_ros.conversions import (avatar_frame_vertices, avatar_from_msg, image_to_array, mesh_from_msg,
@@ -60,17 +61,14 @@ DIAGNOSTIC_LEVELS = {0: "INFO", 1: "WARN", 2: "ERROR", 3: "DEBUG"}  # OK, WARN, 
 class SceneSettings:
     """How the viewer's images are logged."""
 
-    log_images: bool = True
-    image_max_side: int = 640
-    """images are downscaled to this longer side, px (0 = full size)"""
-    jpeg_quality: int = 75
-    """JPEG quality of logged images, 1..100"""
-    image_rate_hz: float = 10.0
-    """at most this many camera images per second of stamp time (0 = every image)"""
-    mesh_max_vertices: int = 2500
-    """vertex budget of the shown avatar (body + garments, a vertex-clustering level of detail; 0 = full meshes)"""
-    mesh_rate_hz: float = 10.0
-    """at most this many avatar meshes per second of stamp time (0 = every frame; timings go every frame)"""
+    log_images: bool = setting(True, "log camera and keyframe images")
+    image_max_side: int = setting(640, "images are downscaled to this longer side, px (0 = full size)")
+    jpeg_quality: int = setting(75, "JPEG quality of logged images, 1..100")
+    image_rate_hz: float = setting(10.0, "camera images logged per second of stamp time, at most (0 = every image)")
+    mesh_max_vertices: int = setting(2500, "vertex budget of the shown avatar, body + garments (a vertex-clustering "
+                                           "level of detail; 0 = full meshes)")
+    mesh_rate_hz: float = setting(10.0, "avatar meshes logged per second of stamp time, at most (0 = every frame; "
+                                        "timings go every frame)")
 
     def __post_init__(self):
         if not 1 <= self.jpeg_quality <= 100:
