@@ -15,8 +15,19 @@ TIERS = dict(tier_names=("best", "middle", "low"), tier_fractions=(1.0, 0.5, 0.2
 
 
 def controller(**settings) -> DeadlineController:
-    return DeadlineController(DeadlineConfig(**{**TIERS, "step_down_after": 2, "step_up_after": 3, **settings}),
-                              frame_time_s=0.1)  # budget 80 ms
+    return DeadlineController(DeadlineConfig(**{**TIERS, "step_down_after": 2, "step_up_after": 3, "start_tier": "best",
+                                                **settings}), frame_time_s=0.1)  # budget 80 ms
+
+
+def test_the_controller_starts_at_the_cheapest_tier_and_steps_up_while_it_has_headroom():
+    deadline = DeadlineController(DeadlineConfig(**TIERS, step_up_after=3), frame_time_s=0.1)
+    assert deadline.tier.name == "low"
+    for _ in range(3):
+        deadline.observe(10.0)
+    assert deadline.tier.name == "middle"  # 10 ms < 0.7 x 80, middle estimated at 20 ms
+    for _ in range(3):
+        deadline.observe(15.0)
+    assert deadline.tier.name == "best"
 
 
 def test_frames_over_budget_step_down_one_tier_at_a_time_and_stop_at_the_last():
@@ -71,6 +82,7 @@ def test_a_fixed_tier_or_a_disabled_controller_never_moves():
     (dict(tier_fractions=(1.0, 0.0, 0.25)), "simulated fraction must lie in (0, 1]"),
     (dict(tier_names=("a", "a", "b")), "unique"),
     (dict(fixed_tier="nope"), "not one of"),
+    (dict(start_tier="nope"), "start_tier 'nope' is not one of"),
     (dict(tier_global_iterations=(2, -1, 0)), "global iterations must be >= 0"),
     (dict(budget_fraction=float("nan")), "budget_fraction out of range"),
 ])
@@ -113,7 +125,7 @@ def avatar():
 
 def test_the_animator_runs_the_tier_the_controller_picks(avatar):
     # A budget no machine meets: every frame is late, so the controller walks down to the last tier.
-    deadline = DeadlineConfig(**TIERS, budget_fraction=1e-6, step_down_after=1)
+    deadline = DeadlineConfig(**TIERS, budget_fraction=1e-6, step_down_after=1, start_tier="best")
     animator = GarmentAnimator(AnimatorConfig(solver="network+global", up=(0.0, 1.0, 0.0), deadline=deadline),
                                tiny_dynamics())
     animator.set_avatar(avatar)

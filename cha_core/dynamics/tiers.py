@@ -8,7 +8,8 @@ the skinned pose (VertexSubset.expand): the network is resolution-agnostic (its 
 graphs on the vertices), so a smaller subset is the same physics on a coarser sampling.
 
 The controller keeps the frame's processing time (the dynamics node's whole callback) under
-`budget_fraction` of the frame time: `step_down_after` frames over budget in a row move one tier
+`budget_fraction` of the frame time. It starts at `start_tier` (default the cheapest, so a new
+stream is smooth from its first frame and the quality rises as the measured cost allows); `step_down_after` frames over budget in a row move one tier
 down; `step_up_after` frames with headroom in a row (the current tier's recent cost under
 `headroom` × budget and the next tier's estimate within budget) try one tier up. A tier tried up
 that is left again within `step_up_after` frames doubles the wait before the next try (up to
@@ -47,6 +48,8 @@ class DeadlineConfig:
     enabled: bool = setting(True, "pick the quality tier per frame from the measured frame cost (off: the "
                                   "first tier, or fixed_tier, always)")
     fixed_tier: str = setting("", "run this tier on every frame (benches, deterministic replay); '' = controlled")
+    start_tier: str = setting("", "the controlled tier of the first frame ('' = the cheapest: a new avatar streams "
+                                  "smoothly at once and steps up as the measured cost allows)")
     tier_names: tuple[str, ...] = setting(("full+global", "full", "half", "quarter", "eighth"),
                                           "quality tiers, best first")
     tier_fractions: tuple[float, ...] = setting((1.0, 1.0, 0.5, 0.25, 0.125),
@@ -81,8 +84,9 @@ class DeadlineConfig:
                                  f"{tier.simulated_fraction}")
             if tier.global_iterations < 0:
                 raise ValueError(f"tier {tier.name!r}: global iterations must be >= 0, got {tier.global_iterations}")
-        if self.fixed_tier and self.fixed_tier not in self.tier_names:
-            raise ValueError(f"fixed_tier {self.fixed_tier!r} is not one of {self.tier_names}")
+        for name in ("fixed_tier", "start_tier"):
+            if getattr(self, name) and getattr(self, name) not in self.tier_names:
+                raise ValueError(f"{name} {getattr(self, name)!r} is not one of {self.tier_names}")
         for name in ("budget_fraction", "headroom"):
             value = getattr(self, name)
             if not (np.isfinite(value) and 0.0 < value <= 1.0 + (name == "budget_fraction") * 9.0):
@@ -103,15 +107,17 @@ class DeadlineController:
         self.config = config
         self.tiers = config.tiers()
         self.budget_ms = 1e3 * config.budget_fraction * frame_time_s
-        self.index = self.tiers.index(self._by_name(config.fixed_tier)) if config.fixed_tier else 0
+        if config.fixed_tier:
+            self.index = config.tier_names.index(config.fixed_tier)
+        elif not config.enabled:
+            self.index = 0
+        else:
+            self.index = config.tier_names.index(config.start_tier) if config.start_tier else len(self.tiers) - 1
         self._cost: dict[int, float] = {}
         self._over = self._under = 0
         self._frames_at_tier = 0
         self._tried_up = False
         self._wait = config.step_up_after
-
-    def _by_name(self, name: str) -> QualityTier:
-        return next(tier for tier in self.tiers if tier.name == name)
 
     @property
     def controlled(self) -> bool:
