@@ -87,10 +87,10 @@ class DeadlineConfig:
         for name in ("fixed_tier", "start_tier"):
             if getattr(self, name) and getattr(self, name) not in self.tier_names:
                 raise ValueError(f"{name} {getattr(self, name)!r} is not one of {self.tier_names}")
-        for name in ("budget_fraction", "headroom"):
+        for name, upper in (("budget_fraction", 10.0), ("headroom", 1.0)):
             value = getattr(self, name)
-            if not (np.isfinite(value) and 0.0 < value <= 1.0 + (name == "budget_fraction") * 9.0):
-                raise ValueError(f"{name} out of range: {value}")
+            if not (np.isfinite(value) and 0.0 < value <= upper):
+                raise ValueError(f"{name} out of range (0, {upper:g}]: {value}")
         if self.step_down_after < 1 or self.step_up_after < 1 or self.max_step_up_after < self.step_up_after:
             raise ValueError("step_down_after, step_up_after >= 1 and max_step_up_after >= step_up_after required")
 
